@@ -1,0 +1,39 @@
+"""Conversions between the correction (g, o) and the detector model (a, b).
+
+Correction ``x = g*y + o``; detector model ``y = a*T + b``: ``a = 1/g`` and
+``b = -o/g``. All arrays float32, flat (B*H*W,).
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def correction_to_detector(
+    gain: wp.array(dtype=wp.float32),
+    offset: wp.array(dtype=wp.float32),
+    detector_gain: wp.array(dtype=wp.float32),
+    detector_offset: wp.array(dtype=wp.float32),
+):
+    """a = 1/g, b = -o/g (0 where g is 0, which no estimator produces)."""
+    p = wp.tid()
+    g = gain[p]
+    inv = float(0.0)
+    if g != 0.0:
+        inv = 1.0 / g
+    detector_gain[p] = inv
+    detector_offset[p] = -offset[p] * inv
+
+
+@wp.kernel
+def apply_correction(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    gain: wp.array(dtype=wp.float32),
+    offset: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+):
+    """corrected = g*y + o for one frame of a batch starting at frame_offset."""
+    p = wp.tid()
+    corrected[frame_offset + p] = gain[p] * frames[frame_offset + p] + offset[p]

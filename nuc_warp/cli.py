@@ -1,0 +1,145 @@
+"""Command line: ``nuc-warp correct`` and ``nuc-warp simulate``.
+
+User errors (missing file, bad shape, unknown format, bad option) print one
+line to stderr and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+
+import numpy as np
+
+from . import __version__
+from .errors import InputError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise InputError(message)
+
+
+def _add_input_options(p):
+    p.add_argument("--shape", nargs=2, type=int, metavar=("H", "W"), help="raw input: frame height and width")
+    p.add_argument("--dtype", help="raw input: u1, u2, u4 or f4; prefix '>' for big-endian (default u2)")
+    p.add_argument("--header-bytes", type=int, default=0, help="raw input: bytes of file header to skip")
+    p.add_argument("--frame-header-bytes", type=int, default=0, help="raw input: bytes of header before each frame")
+    p.add_argument("--bits", type=int, help="significant bits of integer counts (default: the dtype's width)")
+    p.add_argument("--full-scale", type=float, help="counts per normalised unit (overrides --bits)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="nuc-warp", description="Scene-based nonuniformity correction of IR sequences with Warp.")
+    parser.add_argument("--version", action="version", version=f"nuc-warp {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    c = sub.add_parser("correct", help="correct raw sequences and write EXR frames",
+                       description="Correct raw IR sequences; with no INPUT, the bundled Lepton sample.")
+    c.add_argument("inputs", nargs="*", metavar="INPUT",
+                   help=".npy, raw, multi-page TIFF, image glob/printf pattern or directory; sequences of the "
+                        "same shape run as one batch")
+    c.add_argument("-o", "--output", default="nuc_warp_out", help="output folder (default: nuc_warp_out)")
+    c.add_argument("--method", default="lms", choices=["lms"], help="estimator (default: lms)")
+    c.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
+    c.add_argument("--lr", type=float, default=0.05, help="LMS step eta for normalised frames (default 0.05)")
+    c.add_argument("--window", type=int, default=3, help="LMS window size k, odd (default 3)")
+    c.add_argument("--neighbourhood", choices=["box", "cross"], default="box",
+                   help="LMS window: k x k box, or cross (k=3: 4 neighbours)")
+    c.add_argument("--adaptive", action="store_true", help="LMS adaptive step eta/(1+local variance)")
+    c.add_argument("--chunk", type=int, default=32, help="frames per chunk (default 32)")
+    c.add_argument("--float", dest="pixel_type", action="store_const", const="float", default="half",
+                   help="write 32-bit float EXR (default: half)")
+    c.add_argument("--compression", default="zip", help="EXR compression (default zip; lossless only unless "
+                                                        "--allow-lossy)")
+    c.add_argument("--allow-lossy", action="store_true", help="allow a lossy EXR compression (dwaa, b44, ...)")
+    c.add_argument("--units", choices=["counts", "normalized"], default="counts",
+                   help="output units (default: counts)")
+    c.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_input_options(c)
+
+    s = sub.add_parser("simulate", help="write a simulated raw sequence with known truth (.npy + _truth.npz)")
+    s.add_argument("output", metavar="OUT.npy")
+    s.add_argument("--frames", type=int, default=200)
+    s.add_argument("--shape", nargs=2, type=int, default=(120, 160), metavar=("H", "W"))
+    s.add_argument("--block", type=int, help="frames per block of constant gain/offset (default: all)")
+    s.add_argument("--phi", nargs=4, type=float, default=(0.9, 0.0, 0.0, 0.9), metavar=("A", "R", "D", "B"),
+                   help="transition matrix [[alpha, rho], [delta, beta]]")
+    s.add_argument("--gain-spread", type=float, default=0.05)
+    s.add_argument("--offset-spread", type=float, default=0.05)
+    s.add_argument("--read-noise", type=float, default=0.001)
+    s.add_argument("--bits", type=int, default=14)
+    s.add_argument("--scene", choices=["texture", "uniform"], default="texture")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--overwrite", action="store_true")
+    return parser
+
+
+def _run_correct(args) -> int:
+    from .correct import correct_sequences
+    from .io import open_sequence
+    from .sample import sample_reader
+
+    if args.inputs:
+        readers = [open_sequence(p, shape=args.shape, dtype=args.dtype, header_bytes=args.header_bytes,
+                                 frame_header_bytes=args.frame_header_bytes, bits=args.bits,
+                                 full_scale=args.full_scale) for p in args.inputs]
+    else:
+        readers = [sample_reader()]
+        print(f"no INPUT: correcting the bundled sample ({readers[0].name}, {readers[0].num_frames} frames)",
+              file=sys.stderr)
+    params = {"step": args.lr, "window": args.window, "neighbourhood": args.neighbourhood,
+              "adaptive": args.adaptive}
+    summary = correct_sequences(readers, args.output, method=args.method, device=args.device, method_params=params,
+                                chunk_frames=args.chunk, pixel_type=args.pixel_type, compression=args.compression,
+                                allow_lossy=args.allow_lossy, units=args.units, overwrite=args.overwrite,
+                                progress=not args.quiet)
+    for line in summary.lines():
+        print(line)
+    return 0
+
+
+def _run_simulate(args) -> int:
+    from .simulate import simulate_sequence
+
+    if not args.output.endswith(".npy"):
+        raise InputError(f"output must end in .npy, got {args.output}")
+    truth_path = args.output[:-4] + "_truth.npz"
+    for path in (args.output, truth_path):
+        if os.path.exists(path) and not args.overwrite:
+            raise InputError(f"{path} exists already: pass --overwrite to replace it")
+    a, r, d, b = args.phi
+    sim = simulate_sequence(args.frames, args.shape[0], args.shape[1], block_length=args.block,
+                            phi=((a, r), (d, b)), gain_spread=args.gain_spread, offset_spread=args.offset_spread,
+                            read_noise=args.read_noise, bits=args.bits, scene=args.scene, seed=args.seed)
+    np.save(args.output, sim.frames)
+    np.savez_compressed(truth_path, scene=sim.scene, gain=sim.gain, offset=sim.offset, phi=sim.phi,
+                        block_length=sim.block_length, full_scale=sim.full_scale)
+    print(f"wrote {args.output} {sim.frames.shape} {sim.frames.dtype} and {truth_path}")
+    return 0
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
+    try:
+        args = build_parser().parse_args(argv)
+        import warp as wp
+
+        wp.config.quiet = True
+        wp.config.log_level = wp.LOG_WARNING
+        if args.command == "correct":
+            return _run_correct(args)
+        return _run_simulate(args)
+    except InputError as exc:
+        print(f"nuc-warp: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("nuc-warp: interrupted (outputs written so far are complete files)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,216 @@
+"""The correction driver: reader -> device -> estimator -> EXR writer.
+
+``correct_sequences`` corrects one or more sequences; sequences of the same
+shape (T, H, W) run together as one batch (one kernel launch per frame for the
+whole batch). Everything that can be checked is checked before the first
+output is written: input files, their shapes, float data for NaN/Inf, output
+targets.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from . import __version__
+from .errors import InputError
+from .estimator import to_device_frames
+from .exr import FrameWriter, check_compression, write_exr
+from .io import FrameReader
+from .lms import LMSEstimator
+from .metrics import roughness
+
+log = logging.getLogger(__name__)
+
+ESTIMATORS = {"lms": LMSEstimator}
+UNITS = ("counts", "normalized")
+
+
+def default_device() -> str:
+    """``cuda:0`` when a CUDA device is present, else ``cpu``."""
+    wp.init()
+    return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+
+
+def make_estimator(method: str, batch: int, height: int, width: int, device, **params):
+    """An estimator by name (``lms``, ...) with its parameters."""
+    if method not in ESTIMATORS:
+        raise InputError(f"unknown method '{method}': expected one of {', '.join(sorted(ESTIMATORS))}")
+    try:
+        return ESTIMATORS[method](batch, height, width, device, **params)
+    except TypeError as exc:
+        raise InputError(f"bad parameter for method '{method}': {exc}") from None
+
+
+@dataclass
+class SequenceSummary:
+    """What happened to one input sequence."""
+
+    name: str
+    output: str
+    frames_in: int
+    frames_written: int = 0
+    roughness_raw: float = 0.0
+    roughness_corrected: float = 0.0
+
+
+@dataclass
+class CorrectionSummary:
+    """Totals of a ``correct_sequences`` run."""
+
+    method: str
+    device: str
+    sequences: list = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def frames_in(self) -> int:
+        return sum(s.frames_in for s in self.sequences)
+
+    @property
+    def frames_written(self) -> int:
+        return sum(s.frames_written for s in self.sequences)
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames_in / self.seconds if self.seconds > 0 else 0.0
+
+    def lines(self) -> list:
+        out = [f"{s.name}: {s.frames_written}/{s.frames_in} frames -> {s.output}; mean roughness "
+               f"raw {s.roughness_raw:.5f} corrected {s.roughness_corrected:.5f}" for s in self.sequences]
+        out.append(f"{self.method} on {self.device}: {self.frames_in} frames in, {self.frames_written} written, "
+                   f"{self.seconds:.2f} s, {self.frames_per_second:.1f} frames/s")
+        return out
+
+
+def output_folders(readers: list, outdir: str) -> list:
+    """One folder per sequence: ``outdir`` itself for a single sequence, else
+    ``outdir/<name>`` (names must then be unique)."""
+    if len(readers) == 1:
+        return [outdir]
+    names = [r.name for r in readers]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise InputError(f"several inputs are named {dupes[0]!r}: outputs would collide; rename them")
+    return [os.path.join(outdir, n) for n in names]
+
+
+def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device=None,
+                      method_params: dict | None = None, chunk_frames: int = 32, pixel_type: str = "half",
+                      compression: str = "zip", allow_lossy: bool = False, units: str = "counts",
+                      overwrite: bool = False, progress: bool = False) -> CorrectionSummary:
+    """Correct sequences and write one EXR per frame plus a parameter map.
+
+    Args:
+        readers: open ``FrameReader``s.
+        outdir: output folder (see ``output_folders``); may not be the folder
+            of an input.
+        method: estimator name; ``method_params`` its keyword parameters.
+        device: Warp device (default: CUDA when present, else CPU).
+        chunk_frames: frames read, copied and corrected per chunk (memory is
+            bounded by chunk_frames * B * H * W * 12 bytes).
+        pixel_type, compression, allow_lossy: EXR encoding.
+        units: ``counts`` (corrected * full scale) or ``normalized``.
+        overwrite: replace existing outputs.
+        progress: show a tqdm progress bar with frames/s.
+
+    Writes, per sequence: ``frame_NNNNNN.exr`` (one channel Y) and
+    ``parameters.exr`` (channels gain, offset: the detector a and b in force
+    after the last frame, b in output units).
+    """
+    if not readers:
+        raise InputError("no input sequence")
+    if units not in UNITS:
+        raise InputError(f"units must be one of {UNITS}, got '{units}'")
+    compression = check_compression(compression, allow_lossy)
+    device = wp.get_device(device or default_device())
+    method_params = dict(method_params or {})
+    folders = output_folders(readers, outdir)
+    outdir_abs = os.path.abspath(outdir)
+    protected = [f for r in readers for f in r.files]
+    for r in readers:
+        input_dirs = {os.path.dirname(f) for f in r.files}
+        if any(os.path.abspath(fo) in input_dirs for fo in folders) or outdir_abs in input_dirs:
+            raise InputError(f"output folder {outdir} is the folder of input {r.path}: choose another one")
+
+    writers = []
+    for r, folder in zip(readers, folders):
+        attrs = {"nucwarp:source": os.path.abspath(r.path), "nucwarp:method": method,
+                 "nucwarp:parameters": method_params, "nucwarp:version": __version__,
+                 "nucwarp:units": units, "nucwarp:full_scale": r.full_scale}
+        w = FrameWriter(folder, r.num_frames, pixel_type=pixel_type, compression=compression, attributes=attrs,
+                        overwrite=overwrite)
+        w.check(protected)
+        if not overwrite and os.path.exists(os.path.join(folder, "parameters.exr")):
+            raise InputError(f"{os.path.join(folder, 'parameters.exr')} exists already: pass --overwrite to replace it")
+        writers.append(w)
+    for r in readers:
+        r.validate()
+
+    summary = CorrectionSummary(method, str(device))
+    groups = {}
+    for k, r in enumerate(readers):
+        groups.setdefault(r.shape, []).append(k)
+    bar = _progress(sum(r.num_frames for r in readers), progress)
+    start = time.perf_counter()
+    try:
+        for shape, members in groups.items():
+            _correct_group([readers[k] for k in members], [writers[k] for k in members], shape, method,
+                           method_params, device, chunk_frames, units, summary, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    summary.seconds = time.perf_counter() - start
+    for s in summary.sequences:
+        if s.frames_written != s.frames_in:
+            raise RuntimeError(f"{s.name}: {s.frames_in} frames in but {s.frames_written} written")
+    return summary
+
+
+def _correct_group(readers, writers, shape, method, params, device, chunk_frames, units, summary, bar):
+    num_frames, height, width = shape
+    batch = len(readers)
+    estimator = make_estimator(method, batch, height, width, device, **params)
+    infos = [SequenceSummary(r.name, w.folder, r.num_frames) for r, w in zip(readers, writers)]
+    rough_raw = np.zeros(batch)
+    rough_corr = np.zeros(batch)
+    host = np.empty((chunk_frames, batch, height, width), dtype=np.float32)
+    for start in range(0, num_frames, chunk_frames):
+        stop = min(start + chunk_frames, num_frames)
+        n = stop - start
+        for b, r in enumerate(readers):
+            host[:n, b] = r.read(start, stop)
+        frames = to_device_frames(host[:n], device)
+        corrected = estimator.process(frames)
+        rough_raw += roughness(frames, height, width).reshape(n, batch).sum(axis=0)
+        rough_corr += roughness(corrected, height, width).reshape(n, batch).sum(axis=0)
+        out = corrected.numpy().reshape(n, batch, height, width)
+        for b, (r, w) in enumerate(zip(readers, writers)):
+            scale = r.full_scale if units == "counts" else 1.0
+            for t in range(n):
+                w.write(start + t, out[t, b] * scale)
+            infos[b].frames_written = w.written
+        if bar is not None:
+            bar.update(n * batch)
+    gain, offset = estimator.parameter_maps()
+    for b, (r, w) in enumerate(zip(readers, writers)):
+        scale = r.full_scale if units == "counts" else 1.0
+        write_exr(os.path.join(w.folder, "parameters.exr"), np.stack([gain[b], offset[b] * scale], axis=-1),
+                  pixel_type="float", compression=w.compression, channels=("gain", "offset"),
+                  attributes={**w.attributes, "nucwarp:frames": num_frames})
+        infos[b].roughness_raw = rough_raw[b] / num_frames
+        infos[b].roughness_corrected = rough_corr[b] / num_frames
+    summary.sequences.extend(infos)
+
+
+def _progress(total: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="frame", dynamic_ncols=True)

@@ -1,0 +1,125 @@
+"""The estimator interface shared by LMS, RLS and the statistical algorithm.
+
+An estimator holds per-pixel state for a batch of B sequences of H x W frames
+on one Warp device and corrects frames chunk by chunk. Every estimator keeps
+its correction as ``x = g*y + o`` (the statistical method's ``(y - b)/a`` is
+the same with ``g = 1/a``, ``o = -b/a``), so the detector parameters
+``a = 1/g``, ``b = -o/g`` are available from all of them in the same way.
+
+Frames travel as flat float32 arrays in normalised units: a chunk of n frames
+is (n * B * H * W,), frame after frame, image after image.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .errors import InputError
+from .kernels import parameters as parameter_kernels
+
+
+class Estimator:
+    """Base class: subclasses implement ``step``.
+
+    Args:
+        batch, height, width: B sequences of H x W frames.
+        device: Warp device of the state.
+        sample_every: frames between two detector-parameter samples passed to
+            the observers (0: never); the statistical method samples once per
+            block whatever this is.
+
+    Attributes:
+        gain, offset: correction g, o; wp.array float32 (B*H*W,).
+        frames_seen: frames processed so far (per sequence).
+        observers: callables ``f(sample_index, a, b)`` with a, b wp.array float32
+            (B*H*W,) on the device, valid only during the call.
+    """
+
+    method = "base"
+
+    def __init__(self, batch: int, height: int, width: int, device=None, sample_every: int = 0):
+        if batch < 1 or height < 1 or width < 1:
+            raise InputError(f"bad batch shape ({batch}, {height}, {width})")
+        if sample_every < 0:
+            raise InputError(f"sample_every must be >= 0, got {sample_every}")
+        self.batch, self.height, self.width = batch, height, width
+        self.num_pixels = batch * height * width
+        self.device = wp.get_device(device)
+        self.sample_every = sample_every
+        self.frames_seen = 0
+        self.samples = 0
+        self.observers = []
+        self._a = wp.empty(self.num_pixels, dtype=wp.float32, device=self.device)
+        self._b = wp.empty(self.num_pixels, dtype=wp.float32, device=self.device)
+
+    @property
+    def parameters(self) -> dict:
+        """The method's parameters, for metadata and reports."""
+        return {}
+
+    def step(self, frames: wp.array, frame_offset: int, corrected: wp.array) -> None:
+        """Correct one frame of the batch (at ``frame_offset`` in ``frames``) into
+        ``corrected`` at the same position, and update the state."""
+        raise NotImplementedError
+
+    def process(self, frames: wp.array, corrected: wp.array | None = None) -> wp.array:
+        """Correct a chunk: frames float32 (n*B*H*W,) on the estimator's device.
+
+        Returns:
+            corrected frames, float32 (n*B*H*W,), normalised units.
+        """
+        if frames.device != self.device:
+            raise InputError(f"frames are on {frames.device}, the estimator on {self.device}")
+        if frames.dtype != wp.float32 or frames.ndim != 1 or frames.shape[0] % self.num_pixels:
+            raise InputError(
+                f"expected flat float32 frames of a multiple of {self.num_pixels} values, "
+                f"got {frames.dtype.__name__} shape {frames.shape}"
+            )
+        if corrected is None:
+            corrected = wp.empty_like(frames)
+        for t in range(frames.shape[0] // self.num_pixels):
+            self.step(frames, t * self.num_pixels, corrected)
+            self.frames_seen += 1
+            if self.sample_every and self.frames_seen % self.sample_every == 0:
+                self._notify()
+        return corrected
+
+    def detector_parameters(self) -> tuple:
+        """(a, b): detector gain and offset implied by the correction, as
+        wp.array float32 (B*H*W,) (scratch buffers, overwritten on the next
+        call)."""
+        wp.launch(parameter_kernels.correction_to_detector, self.num_pixels,
+                  inputs=[self.gain, self.offset], outputs=[self._a, self._b], device=self.device)
+        return self._a, self._b
+
+    def parameter_maps(self) -> tuple:
+        """(a, b) as NumPy float32 arrays (B, H, W)."""
+        a, b = self.detector_parameters()
+        shape = (self.batch, self.height, self.width)
+        return a.numpy().reshape(shape), b.numpy().reshape(shape)
+
+    def _notify(self) -> None:
+        if self.observers:
+            a, b = self.detector_parameters()
+            for observer in self.observers:
+                observer(self.samples, a, b)
+        self.samples += 1
+
+
+def collect_history(estimator: Estimator) -> list:
+    """Attach an observer that copies every parameter sample to the host.
+
+    Returns the list it fills with (a, b) NumPy float32 (B, H, W) pairs; for
+    small data and tests (the model code accumulates on the device instead).
+    """
+    history = []
+    shape = (estimator.batch, estimator.height, estimator.width)
+    estimator.observers.append(lambda k, a, b: history.append((a.numpy().reshape(shape), b.numpy().reshape(shape))))
+    return history
+
+
+def to_device_frames(frames: np.ndarray, device) -> wp.array:
+    """Host frames (n, B, H, W) or (n, H, W) float32 -> flat wp.array on ``device``."""
+    frames = np.ascontiguousarray(frames, dtype=np.float32).reshape(-1)
+    return wp.array(frames, dtype=wp.float32, device=device)

@@ -1,0 +1,170 @@
+"""EXR output through OpenImageIO: corrected frames and parameter maps.
+
+Every file is written under a temporary name in the target folder and renamed
+into place, so an interrupted run never leaves a half-written frame.
+OpenImageIO writes wrong pixels from a 2D array, so images go out as
+(H, W, C).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from .errors import InputError
+
+LOSSLESS_COMPRESSIONS = ("zip", "zips", "piz", "rle", "none")
+LOSSY_COMPRESSIONS = ("dwaa", "dwab", "pxr24", "b44", "b44a")
+PIXEL_TYPES = ("half", "float")
+
+
+def frame_name(index: int, digits: int = 6) -> str:
+    """File name of corrected frame ``index``: ``frame_000042.exr``."""
+    return f"frame_{index:0{digits}d}.exr"
+
+
+def check_compression(compression: str, allow_lossy: bool = False) -> str:
+    """Validate an EXR compression name; lossy ones only when asked for."""
+    name = compression.lower()
+    if name in LOSSY_COMPRESSIONS and not allow_lossy:
+        raise InputError(f"compression '{compression}' is lossy: pass --allow-lossy to use it")
+    if name not in LOSSLESS_COMPRESSIONS + LOSSY_COMPRESSIONS:
+        raise InputError(
+            f"unknown EXR compression '{compression}': expected one of {', '.join(LOSSLESS_COMPRESSIONS + LOSSY_COMPRESSIONS)}"
+        )
+    return name
+
+
+def _attribute_value(value):
+    if isinstance(value, (bool, np.bool_)):
+        return int(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value)
+    if isinstance(value, str):
+        return value
+    return json.dumps(value)
+
+
+def write_exr(path: str, image: np.ndarray, *, pixel_type: str = "half", compression: str = "zip",
+              channels: tuple | None = None, attributes: dict | None = None) -> None:
+    """Write one EXR atomically (temporary name, then rename).
+
+    Args:
+        path: destination ``.exr`` path.
+        image: float array (H, W) or (H, W, C).
+        pixel_type: ``half`` or ``float``.
+        compression: an OpenEXR compression name.
+        channels: channel names (default Y for one channel).
+        attributes: metadata; strings, ints and floats stored as is, other
+            values as JSON strings.
+
+    Raises:
+        OSError: OpenImageIO could not write the file (nothing is left behind).
+    """
+    import OpenImageIO as oiio
+
+    if pixel_type not in PIXEL_TYPES:
+        raise InputError(f"pixel type must be one of {PIXEL_TYPES}, got '{pixel_type}'")
+    image = np.ascontiguousarray(image, dtype=np.float32)
+    if image.ndim == 2:
+        image = image[:, :, None]
+    height, width, nchannels = image.shape
+    spec = oiio.ImageSpec(width, height, nchannels, oiio.HALF if pixel_type == "half" else oiio.FLOAT)
+    spec.channelnames = tuple(channels) if channels else (("Y",) if nchannels == 1 else spec.channelnames)
+    spec.attribute("compression", compression)
+    for key, value in (attributes or {}).items():
+        spec.attribute(key, _attribute_value(value))
+
+    folder, name = os.path.split(path)
+    tmp = os.path.join(folder, f".{name}.{os.getpid()}.partial.exr")
+    try:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None:
+            raise OSError(f"{path}: cannot create EXR writer ({oiio.geterror()})")
+        if not out.open(tmp, spec):
+            raise OSError(f"{path}: cannot open for writing ({out.geterror()})")
+        ok = out.write_image(image)
+        err = out.geterror() if not ok else ""
+        if not out.close() and ok:
+            ok, err = False, out.geterror()
+        if not ok:
+            raise OSError(f"{path}: write failed ({err})")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def read_exr(path: str) -> tuple:
+    """Read an EXR: returns (pixels float32 (H, W, C), attributes dict)."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise InputError(f"{path}: cannot open ({oiio.geterror()})")
+    try:
+        spec = inp.spec()
+        pixels = inp.read_image("float")
+        attributes = {a.name: a.value for a in spec.extra_attribs}
+        attributes["channelnames"] = tuple(spec.channelnames)
+    finally:
+        inp.close()
+    return np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels), attributes
+
+
+class FrameWriter:
+    """Writes the corrected frames of one sequence into a folder.
+
+    Args:
+        folder: output folder (created if missing).
+        num_frames: frames that will be written (for the zero padding and the
+            overwrite check).
+        pixel_type, compression: as in ``write_exr``.
+        attributes: metadata written on every frame (the frame index is added).
+        overwrite: replace existing outputs; otherwise they are an error,
+            raised by ``check`` before anything is written.
+    """
+
+    def __init__(self, folder: str, num_frames: int, *, pixel_type: str = "half", compression: str = "zip",
+                 attributes: dict | None = None, overwrite: bool = False):
+        self.folder = folder
+        self.num_frames = num_frames
+        self.digits = max(6, len(str(num_frames - 1)))
+        self.pixel_type = pixel_type
+        self.compression = compression
+        self.attributes = dict(attributes or {})
+        self.overwrite = overwrite
+        self.written = 0
+
+    def path(self, index: int) -> str:
+        return os.path.join(self.folder, frame_name(index, self.digits))
+
+    def targets(self) -> list:
+        return [self.path(k) for k in range(self.num_frames)]
+
+    def check(self, protected: list = ()) -> None:
+        """Refuse before writing: a target that is an input file, or that exists
+        without ``overwrite``."""
+        protected = {os.path.abspath(p) for p in protected}
+        existing = []
+        for target in self.targets():
+            if os.path.abspath(target) in protected:
+                raise InputError(f"output {target} would overwrite an input file")
+            if not self.overwrite and os.path.exists(target):
+                existing.append(target)
+        if existing:
+            raise InputError(
+                f"{len(existing)} output file(s) exist already, e.g. {existing[0]}: pass --overwrite to replace them"
+            )
+
+    def write(self, index: int, frame: np.ndarray) -> str:
+        os.makedirs(self.folder, exist_ok=True)
+        path = self.path(index)
+        write_exr(path, frame, pixel_type=self.pixel_type, compression=self.compression,
+                  attributes={**self.attributes, "nucwarp:frame": int(index)})
+        self.written += 1
+        return path

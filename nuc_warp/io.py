@@ -1,0 +1,393 @@
+"""Streaming readers of raw IR sequences.
+
+Every reader gives frames in chunks, as float32 in *normalised units*
+(``counts / full_scale``), so memory is bounded by the chunk size whatever the
+sequence length. ``full_scale`` is ``2**bits - 1`` for integer data (bits from
+the dtype unless given) and 1.0 for float data unless given; it is recorded in
+the outputs so that frames can be written back in counts.
+
+Formats:
+
+* ``.npy`` of shape (T, H, W), any integer or float dtype (memory-mapped);
+* raw binary (``shape=(H, W)``, ``dtype``, ``header_bytes``,
+  ``frame_header_bytes``), memory-mapped;
+* multi-page TIFF, through OpenImageIO;
+* image sequences (EXR, TIFF, PNG, ...) given as a glob (``frames/*.png``), a
+  printf pattern (``frames/f%04d.exr``) or a directory, through OpenImageIO,
+  with integer counts kept as integers (uint16 read as uint16).
+
+Float input holding NaN or Inf is an error (nothing is masked): ``validate``
+scans float sequences before any output is written.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+
+IMAGE_EXTENSIONS = (".exr", ".tif", ".tiff", ".png", ".pgm", ".ppm", ".dpx", ".hdr", ".jpg", ".jpeg")
+RAW_EXTENSIONS = (".raw", ".bin", ".dat", ".gray")
+RAW_DTYPES = ("u1", "u2", "u4", "f4")
+_PRINTF = re.compile(r"%(0?\d*)d")
+
+
+def default_full_scale(dtype: np.dtype, bits: int | None = None) -> float:
+    """Value of 1.0 in normalised units for samples of ``dtype``.
+
+    Args:
+        dtype: sample dtype of the source.
+        bits: significant bits of integer counts (e.g. 14 for a Lepton stored
+            as uint16); default: the dtype's width.
+    """
+    dtype = np.dtype(dtype)
+    if bits is not None:
+        if not 1 <= bits <= 32:
+            raise InputError(f"bits must be in 1..32, got {bits}")
+        return float(2**bits - 1)
+    if dtype.kind in "ui":
+        return float(np.iinfo(dtype).max)
+    if dtype.kind == "f":
+        return 1.0
+    raise InputError(f"unsupported sample dtype {dtype}: expected integer or float")
+
+
+class FrameReader:
+    """A sequence of frames read in chunks.
+
+    Attributes:
+        name: a short name of the source (file stem), used to name outputs.
+        path: the source path or pattern.
+        files: the input files (used to refuse writing over them).
+        num_frames, height, width: sequence shape (T, H, W).
+        dtype: sample dtype of the source.
+        full_scale: counts per normalised unit.
+    """
+
+    name: str
+    path: str
+    files: list
+    num_frames: int
+    height: int
+    width: int
+    dtype: np.dtype
+    full_scale: float
+
+    @property
+    def shape(self) -> tuple:
+        return (self.num_frames, self.height, self.width)
+
+    def read_counts(self, start: int, stop: int) -> np.ndarray:
+        """Frames [start, stop) in the source dtype, shape (n, H, W)."""
+        raise NotImplementedError
+
+    def read(self, start: int, stop: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Frames [start, stop) as float32 normalised units, shape (n, H, W).
+
+        Raises:
+            InputError: a float frame holds NaN or Inf.
+        """
+        counts = self.read_counts(start, stop)
+        if out is None:
+            out = np.empty(counts.shape, dtype=np.float32)
+        np.multiply(counts, np.float32(1.0 / self.full_scale), out=out, casting="unsafe")
+        if self.dtype.kind == "f":
+            self._check_finite(out, start)
+        return out
+
+    def chunks(self, chunk_frames: int):
+        """Yield ``(start, frames)`` with frames float32 (n, H, W), n <= chunk_frames."""
+        if chunk_frames < 1:
+            raise InputError(f"chunk size must be >= 1 frame, got {chunk_frames}")
+        for start in range(0, self.num_frames, chunk_frames):
+            yield start, self.read(start, min(start + chunk_frames, self.num_frames))
+
+    def validate(self, chunk_frames: int = 64) -> None:
+        """Check the whole sequence before any output is written: float data is
+        scanned for NaN/Inf, chunk by chunk."""
+        if self.dtype.kind == "f":
+            for start in range(0, self.num_frames, chunk_frames):
+                block = self.read_counts(start, min(start + chunk_frames, self.num_frames))
+                self._check_finite(block, start)
+
+    def _check_finite(self, block: np.ndarray, start: int) -> None:
+        finite = np.isfinite(block)
+        if not finite.all():
+            k, i, j = np.argwhere(~finite)[0]
+            raise InputError(
+                f"{self.path}: frame {start + k} has a non-finite value ({block[k, i, j]}) at row {i}, "
+                f"column {j}; NaN/Inf input is not supported (replace bad pixels first)"
+            )
+
+    def close(self) -> None:
+        pass
+
+    def _set_shape(self, num_frames: int, height: int, width: int) -> None:
+        if num_frames < 1:
+            raise InputError(f"{self.path}: empty input (no frames)")
+        if height < 1 or width < 1:
+            raise InputError(f"{self.path}: bad frame size {height}x{width}")
+        self.num_frames, self.height, self.width = int(num_frames), int(height), int(width)
+
+
+class ArrayReader(FrameReader):
+    """Frames from an in-memory or memory-mapped array of shape (T, H, W)."""
+
+    def __init__(self, frames: np.ndarray, name: str = "array", bits: int | None = None,
+                 full_scale: float | None = None, path: str | None = None):
+        frames = frames if isinstance(frames, np.ndarray) else np.asarray(frames)
+        self.path = path or name
+        self.name = name
+        self.files = [os.path.abspath(path)] if path else []
+        if frames.ndim != 3:
+            raise InputError(f"{self.path}: expected frames of shape (T, H, W), got shape {frames.shape}")
+        self.dtype = frames.dtype
+        self.full_scale = float(full_scale) if full_scale else default_full_scale(frames.dtype, bits)
+        self._frames = frames
+        self._set_shape(*frames.shape)
+
+    def read_counts(self, start, stop):
+        return self._frames[start:stop]
+
+
+class NpyReader(ArrayReader):
+    """A ``.npy`` file of shape (T, H, W), memory-mapped."""
+
+    def __init__(self, path: str, bits: int | None = None, full_scale: float | None = None):
+        try:
+            frames = np.load(path, mmap_mode="r", allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{path}: not a readable .npy file ({exc})") from None
+        super().__init__(frames, _stem(path), bits, full_scale, path)
+
+
+class RawReader(FrameReader):
+    """Raw binary frames: an optional file header, then frames of H*W samples,
+    each optionally preceded by a per-frame record header."""
+
+    def __init__(self, path: str, shape: tuple, dtype: str = "u2", header_bytes: int = 0,
+                 frame_header_bytes: int = 0, bits: int | None = None, full_scale: float | None = None):
+        self.path, self.name, self.files = path, _stem(path), [os.path.abspath(path)]
+        if shape is None or len(shape) != 2:
+            raise InputError(f"{path}: raw input needs the frame shape (--shape H W)")
+        height, width = (int(v) for v in shape)
+        sample = np.dtype(_raw_dtype(dtype))
+        if header_bytes < 0 or frame_header_bytes < 0:
+            raise InputError("header sizes must be >= 0 bytes")
+        frame_bytes = height * width * sample.itemsize
+        record_bytes = frame_bytes + frame_header_bytes
+        size = os.path.getsize(path)
+        payload = size - header_bytes
+        if payload < 0 or payload % record_bytes:
+            raise InputError(
+                f"{path}: {size} bytes is not a {header_bytes}-byte header plus whole frames of "
+                f"{record_bytes} bytes ({frame_header_bytes} header + {height}x{width} {sample.str}); "
+                f"check --shape, --dtype and the header sizes"
+            )
+        num_frames = payload // record_bytes
+        self.dtype = sample
+        self.full_scale = float(full_scale) if full_scale else default_full_scale(sample, bits)
+        self._set_shape(num_frames, height, width)
+        record = np.dtype([("header", f"V{frame_header_bytes}"), ("pixels", sample, (height, width))]) \
+            if frame_header_bytes else np.dtype([("pixels", sample, (height, width))])
+        self._records = np.memmap(path, dtype=record, mode="r", offset=header_bytes, shape=(num_frames,))
+
+    def read_counts(self, start, stop):
+        return self._records["pixels"][start:stop]
+
+
+class TiffReader(FrameReader):
+    """A multi-page TIFF (one frame per subimage), through OpenImageIO."""
+
+    def __init__(self, path: str, bits: int | None = None, full_scale: float | None = None):
+        import OpenImageIO as oiio
+
+        self.path, self.name, self.files = path, _stem(path), [os.path.abspath(path)]
+        self._input = oiio.ImageInput.open(path)
+        if self._input is None:
+            raise InputError(f"{path}: cannot open ({oiio.geterror()})")
+        spec = self._input.spec()
+        pages = 0
+        while self._input.seek_subimage(pages, 0):
+            s = self._input.spec()
+            if (s.height, s.width) != (spec.height, spec.width):
+                raise InputError(f"{path}: page {pages} is {s.height}x{s.width}, page 0 is {spec.height}x{spec.width}")
+            pages += 1
+        self.dtype = _spec_dtype(spec)
+        self._format = _read_format(spec)
+        self.full_scale = float(full_scale) if full_scale else default_full_scale(self.dtype, bits)
+        self._set_shape(pages, spec.height, spec.width)
+
+    def read_counts(self, start, stop):
+        out = np.empty((stop - start, self.height, self.width), dtype=self.dtype)
+        for k in range(start, stop):
+            if not self._input.seek_subimage(k, 0):
+                raise InputError(f"{self.path}: cannot seek to page {k}")
+            out[k - start] = _first_channel(self._input.read_image(self._format), self.path, k)
+        return out
+
+    def close(self):
+        self._input.close()
+
+
+class ImageSequenceReader(FrameReader):
+    """One image file per frame, in sorted (or pattern) order."""
+
+    def __init__(self, files: list, path: str, bits: int | None = None, full_scale: float | None = None):
+        import OpenImageIO as oiio
+
+        self.path, self.files = path, [os.path.abspath(f) for f in files]
+        self.name = _sequence_name(path)
+        if not files:
+            raise InputError(f"{path}: empty input (no image files match)")
+        shapes = {}
+        dtypes = set()
+        for f in files:
+            inp = oiio.ImageInput.open(f)
+            if inp is None:
+                raise InputError(f"{f}: cannot open ({oiio.geterror()})")
+            spec = inp.spec()
+            inp.close()
+            shapes.setdefault((spec.height, spec.width), f)
+            dtypes.add(_spec_dtype(spec))
+        if len(shapes) > 1:
+            (s0, f0), (s1, f1) = list(shapes.items())[:2]
+            raise InputError(
+                f"{path}: mismatched frame shapes: {f0} is {s0[0]}x{s0[1]}, {f1} is {s1[0]}x{s1[1]}"
+            )
+        if len(dtypes) > 1:
+            raise InputError(f"{path}: mixed sample types {sorted(str(d) for d in dtypes)}")
+        (height, width), = shapes
+        self.dtype = dtypes.pop()
+        self.full_scale = float(full_scale) if full_scale else default_full_scale(self.dtype, bits)
+        self._set_shape(len(files), height, width)
+        self._files = list(files)
+
+    def read_counts(self, start, stop):
+        import OpenImageIO as oiio
+
+        out = np.empty((stop - start, self.height, self.width), dtype=self.dtype)
+        for k in range(start, stop):
+            f = self._files[k]
+            inp = oiio.ImageInput.open(f)
+            if inp is None:
+                raise InputError(f"{f}: cannot open ({oiio.geterror()})")
+            try:
+                out[k - start] = _first_channel(inp.read_image(_read_format(inp.spec())), f, 0)
+            finally:
+                inp.close()
+        return out
+
+
+def open_sequence(path: str, *, shape: tuple | None = None, dtype: str | None = None,
+                  header_bytes: int = 0, frame_header_bytes: int = 0, bits: int | None = None,
+                  full_scale: float | None = None) -> FrameReader:
+    """Open a sequence, choosing the reader from the path.
+
+    Args:
+        path: a ``.npy`` file, a raw file (with ``shape``), a TIFF, an image
+            glob/printf pattern, or a directory of images.
+        shape: (H, W) of raw frames; giving it selects the raw reader.
+        dtype: raw sample type: u1, u2, u4 or f4, little-endian unless
+            prefixed with ``>`` (``<`` for little-endian is accepted).
+        header_bytes, frame_header_bytes: raw file header and per-frame header.
+        bits: significant bits of integer counts (default: the dtype's).
+        full_scale: counts per normalised unit, overriding ``bits``.
+
+    Raises:
+        InputError: missing file, unknown format, bad raw size, mismatched
+            frame shapes, empty input.
+    """
+    if full_scale is not None and not (np.isfinite(full_scale) and full_scale > 0):
+        raise InputError(f"full scale must be a positive number, got {full_scale}")
+    kw = dict(bits=bits, full_scale=full_scale)
+    if _is_pattern(path):
+        return ImageSequenceReader(_expand_pattern(path), path, **kw)
+    if os.path.isdir(path):
+        files = sorted(os.path.join(path, f) for f in os.listdir(path) if f.lower().endswith(IMAGE_EXTENSIONS))
+        return ImageSequenceReader(files, path, **kw)
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    ext = os.path.splitext(path)[1].lower()
+    if shape is not None or ext in RAW_EXTENSIONS:
+        return RawReader(path, shape, dtype or "u2", header_bytes, frame_header_bytes, **kw)
+    if dtype is not None or header_bytes or frame_header_bytes:
+        raise InputError(f"{path}: --dtype and header sizes apply to raw input only (give --shape H W)")
+    if ext == ".npy":
+        return NpyReader(path, **kw)
+    if ext in (".tif", ".tiff"):
+        return TiffReader(path, **kw)
+    if ext in IMAGE_EXTENSIONS:
+        return ImageSequenceReader([path], path, **kw)
+    raise InputError(
+        f"{path}: unknown format '{ext or '(no extension)'}': expected .npy, raw ({', '.join(RAW_EXTENSIONS)} "
+        f"or --shape H W), multi-page TIFF, or an image pattern/directory ({', '.join(IMAGE_EXTENSIONS)})"
+    )
+
+
+def _raw_dtype(dtype: str) -> str:
+    order = "<"
+    code = str(dtype)
+    if code[:1] in "<>=|":
+        order, code = ("<" if code[0] in "<=|" else ">"), code[1:]
+    if code not in RAW_DTYPES:
+        raise InputError(f"raw dtype must be one of {', '.join(RAW_DTYPES)} (optionally '>' for big-endian), got '{dtype}'")
+    return order + code
+
+
+def _is_pattern(path: str) -> bool:
+    return any(c in path for c in "*?[") or bool(_PRINTF.search(path))
+
+
+def _expand_pattern(path: str) -> list:
+    if _PRINTF.search(path):
+        files = []
+        first = None
+        for k in range(0, 1_000_000):
+            f = _PRINTF.sub(lambda m: ("%" + m.group(1) + "d") % k, path)
+            if os.path.exists(f):
+                files.append(f)
+                first = k if first is None else first
+            elif first is not None or k > 1:
+                break
+        return files
+    return sorted(glob.glob(path))
+
+
+def _stem(path: str) -> str:
+    return os.path.splitext(os.path.basename(path))[0]
+
+
+def _sequence_name(path: str) -> str:
+    if os.path.isdir(path):
+        return os.path.basename(os.path.normpath(path))
+    head = os.path.basename(path)
+    stem = re.sub(r"[*?\[\]]|%0?\d*d", "", os.path.splitext(head)[0]).strip("_-. ")
+    return stem or os.path.basename(os.path.dirname(os.path.abspath(path))) or "sequence"
+
+
+def _spec_dtype(spec) -> np.dtype:
+    name = str(spec.format)
+    table = {"uint8": np.uint8, "uint16": np.uint16, "uint32": np.uint32, "int8": np.int8, "int16": np.int16,
+             "int32": np.int32, "half": np.float32, "float": np.float32, "double": np.float64}
+    if name not in table:
+        raise InputError(f"unsupported pixel format {name}")
+    return np.dtype(table[name])
+
+
+def _read_format(spec) -> str:
+    name = str(spec.format)
+    return "float" if name == "half" else name
+
+
+def _first_channel(pixels, path: str, index: int) -> np.ndarray:
+    if pixels is None:
+        import OpenImageIO as oiio
+
+        raise InputError(f"{path}: cannot read image {index} ({oiio.geterror()})")
+    return pixels[..., 0] if pixels.ndim == 3 else pixels

@@ -1,0 +1,67 @@
+"""Image-quality metrics: roughness (eq. 14) and PSNR against a known scene."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .kernels import roughness as roughness_kernels
+
+
+def roughness(frames: wp.array, height: int, width: int, sums: wp.array | None = None) -> np.ndarray:
+    """Roughness of every image in a flat float32 device array of stacked
+    H x W images (Warp reduction; float64 partial sums).
+
+    Returns:
+        float64 (images,): (||h*f||_1 + ||h^T*f||_1) / ||f||_1, h = [1, -1],
+        valid differences only; 0 for an all-zero image.
+    """
+    rows = frames.shape[0] // width
+    if sums is None or sums.shape[0] < 3 * rows:
+        sums = wp.empty(3 * rows, dtype=wp.float64, device=frames.device)
+    wp.launch(roughness_kernels.sum_roughness_rows, rows, inputs=[frames, height, width], outputs=[sums],
+              device=frames.device)
+    s = sums.numpy()[: 3 * rows].reshape(-1, height, 3).sum(axis=1)
+    return np.divide(s[:, 0] + s[:, 1], s[:, 2], out=np.zeros(len(s)), where=s[:, 2] > 0)
+
+
+def roughness_numpy(images: np.ndarray) -> np.ndarray:
+    """NumPy reference of ``roughness`` for images (..., H, W)."""
+    f = np.asarray(images, dtype=np.float64)
+    h = np.abs(np.diff(f, axis=-1)).sum(axis=(-2, -1))
+    v = np.abs(np.diff(f, axis=-2)).sum(axis=(-2, -1))
+    a = np.abs(f).sum(axis=(-2, -1))
+    return (h + v) / a
+
+
+def fit_to_scene(image: np.ndarray, scene: np.ndarray) -> np.ndarray:
+    """The affine map ``alpha*image + beta`` closest (least squares) to ``scene``.
+
+    A scene-based NUC recovers the scene only up to a global gain and offset,
+    so images are compared with the truth after this fit.
+    """
+    x = np.asarray(image, dtype=np.float64).ravel()
+    t = np.asarray(scene, dtype=np.float64).ravel()
+    xc = x - x.mean()
+    denom = float(xc @ xc)
+    alpha = float(xc @ (t - t.mean())) / denom if denom > 0 else 0.0
+    return (alpha * (np.asarray(image, dtype=np.float64) - x.mean()) + t.mean()).reshape(np.shape(scene))
+
+
+def rmse(image: np.ndarray, scene: np.ndarray) -> float:
+    """RMSE between the scene and the best affine fit of the image to it."""
+    return float(np.sqrt(np.mean((fit_to_scene(image, scene) - scene) ** 2)))
+
+
+def psnr(image: np.ndarray, scene: np.ndarray) -> float:
+    """PSNR in dB: 20*log10(peak / rmse(image, scene)), peak the scene's
+    range (max - min) over the frame."""
+    scene = np.asarray(scene, dtype=np.float64)
+    peak = float(scene.max() - scene.min())
+    err = rmse(image, scene)
+    return float("inf") if err == 0 else 20.0 * np.log10(peak / err)
+
+
+def mean_psnr(images: np.ndarray, scenes: np.ndarray) -> float:
+    """Mean of ``psnr`` over frames (T, H, W)."""
+    return float(np.mean([psnr(x, t) for x, t in zip(images, scenes)]))

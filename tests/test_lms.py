@@ -1,0 +1,105 @@
+"""LMS kernels against the NumPy reference, and LMS on a simulated sequence."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from nuc_warp import LMSEstimator
+from nuc_warp.estimator import collect_history, to_device_frames
+from nuc_warp.metrics import mean_psnr, roughness_numpy
+from nuc_warp.reference import lms_step, lms_step_fast
+from nuc_warp.simulate import simulate_sequence
+
+RTOL = 1e-5  # float32 kernels vs float32 NumPy over several frames
+
+
+def run_reference(frames, step, radius, cross, adaptive):
+    n, b, h, w = frames.shape
+    g = np.ones((b, h, w), np.float32)
+    o = np.zeros((b, h, w), np.float32)
+    out = []
+    for t in range(n):
+        g, o, x = lms_step(frames[t], g, o, np.float32(step), radius, cross, adaptive)
+        out.append(x)
+    return g, o, np.stack(out)
+
+
+def assert_rel(actual, expected, rtol=RTOL):
+    scale = np.abs(expected).max()
+    err = np.abs(actual - expected).max() / scale
+    assert err <= rtol, f"relative error {err:.3g} > {rtol}"
+
+
+@pytest.mark.parametrize("window,neighbourhood,adaptive", [(3, "box", False), (3, "cross", False),
+                                                           (3, "box", True), (3, "cross", True),
+                                                           (5, "box", False), (5, "cross", True)])
+@pytest.mark.parametrize("kernel", ["rows", "pixels"])
+def test_lms_kernel_matches_numpy(device, rng, kernel, window, neighbourhood, adaptive):
+    if kernel == "rows" and (window != 3 or not wp.get_device(device).is_cpu):
+        pytest.skip("the row kernel serves 3x3 windows on CPU")
+    n, b, h, w = 6, 3, 11, 17  # odd sizes: every edge and corner case
+    frames = rng.uniform(0.1, 0.9, (n, b, h, w)).astype(np.float32)
+    est = LMSEstimator(b, h, w, device, step=0.2, window=window, neighbourhood=neighbourhood, adaptive=adaptive)
+    est.use_row_kernel = kernel == "rows"
+    corrected = est.process(to_device_frames(frames, device)).numpy().reshape(n, b, h, w)
+    g_ref, o_ref, x_ref = run_reference(frames, 0.2, window // 2, neighbourhood == "cross", adaptive)
+    assert_rel(corrected, x_ref)
+    assert_rel(est.gain.numpy().reshape(b, h, w), g_ref)
+    assert_rel(est.offset.numpy().reshape(b, h, w), o_ref)
+    # the state actually moved: the test would catch a kernel that does nothing
+    assert np.abs(o_ref).max() > 1e-2
+
+
+def test_fast_numpy_baseline_is_the_same_update(rng):
+    y = rng.uniform(0, 1, (2, 9, 12)).astype(np.float32)
+    g = rng.uniform(0.9, 1.1, y.shape).astype(np.float32)
+    o = rng.uniform(-0.1, 0.1, y.shape).astype(np.float32)
+    for a, b in zip(lms_step_fast(y, g, o, 0.1), lms_step(y, g, o, 0.1)):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+
+
+def test_chunking_does_not_change_the_result(device, rng):
+    frames = rng.uniform(0.1, 0.9, (8, 1, 10, 12)).astype(np.float32)
+    whole = LMSEstimator(1, 10, 12, device)
+    x_whole = whole.process(to_device_frames(frames, device)).numpy()
+    parts = LMSEstimator(1, 10, 12, device)
+    x_parts = np.concatenate([parts.process(to_device_frames(frames[k:k + 3], device)).numpy() for k in (0, 3, 6)])
+    np.testing.assert_array_equal(x_whole, x_parts)
+
+
+def test_history_is_a_over_g(device, rng):
+    frames = rng.uniform(0.1, 0.9, (4, 2, 8, 9)).astype(np.float32)
+    est = LMSEstimator(2, 8, 9, device, step=0.3, sample_every=2)
+    history = collect_history(est)
+    est.process(to_device_frames(frames, device))
+    assert len(history) == 2
+    a, b = history[-1]
+    g = est.gain.numpy().reshape(2, 8, 9)
+    o = est.offset.numpy().reshape(2, 8, 9)
+    np.testing.assert_allclose(a, 1.0 / g, rtol=1e-6)
+    np.testing.assert_allclose(b, -o / g, rtol=1e-5, atol=1e-7)
+
+
+def test_lms_removes_fixed_pattern_noise_on_a_moving_scene(device):
+    """Gain spread 5 %, offset spread 5 % of full scale, moving texture."""
+    sim = simulate_sequence(300, 48, 64, gain_spread=0.05, offset_spread=0.05, drive_std=(0.0, 0.0), seed=7)
+    frames = sim.frames.astype(np.float32) / sim.full_scale
+    est = LMSEstimator(1, 48, 64, device, step=0.05)
+    corrected = est.process(to_device_frames(frames, device)).numpy().reshape(frames.shape)
+    last = slice(250, 300)
+    psnr_raw = mean_psnr(frames[last], sim.scene[last])
+    psnr_corr = mean_psnr(corrected[last], sim.scene[last])
+    rough_raw = roughness_numpy(frames[last]).mean()
+    rough_corr = roughness_numpy(corrected[last]).mean()
+    # measured on CPU: PSNR 20.4 -> 36.4 dB, roughness 0.265 -> 0.067 (scene's own 0.072)
+    assert psnr_raw < 22.0
+    assert psnr_corr > psnr_raw + 12.0, (psnr_raw, psnr_corr)
+    assert rough_corr < 0.35 * rough_raw, (rough_raw, rough_corr)
+
+
+def test_bad_parameters_are_refused():
+    from nuc_warp import InputError
+
+    for kw in ({"step": 0.0}, {"window": 4}, {"neighbourhood": "ring"}, {"window": 99}):
+        with pytest.raises(InputError):
+            LMSEstimator(1, 16, 16, "cpu", **kw)
