@@ -122,14 +122,36 @@ def _run_simulate(args) -> int:
     return 0
 
 
+def _init_warp_quietly() -> None:
+    """wp.init() without its C-level 'no CUDA driver' notice on a CPU-only
+    machine (the CLI reports a missing device itself); other output passes."""
+    import tempfile
+
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        text = captured.read().decode(errors="replace")
+    kept = [line for line in text.splitlines() if "Could not find or load the NVIDIA CUDA driver" not in line]
+    if kept:
+        print("\n".join(kept), file=sys.stderr)
+
+
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     try:
         args = build_parser().parse_args(argv)
-        import warp as wp
-
-        wp.config.quiet = True
-        wp.config.log_level = wp.LOG_WARNING
+        _init_warp_quietly()
         if args.command == "correct":
             return _run_correct(args)
         return _run_simulate(args)

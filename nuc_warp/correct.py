@@ -152,16 +152,22 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     for r in readers:
         r.validate()
 
-    summary = CorrectionSummary(method, str(device))
+    if chunk_frames < 1:
+        raise InputError(f"chunk size must be >= 1 frame, got {chunk_frames}")
     groups = {}
     for k, r in enumerate(readers):
         groups.setdefault(r.shape, []).append(k)
+    # estimators are built (and their parameters checked) before any write
+    estimators = {shape: make_estimator(method, len(members), shape[1], shape[2], device, **method_params)
+                  for shape, members in groups.items()}
+
+    summary = CorrectionSummary(method, str(device))
     bar = _progress(sum(r.num_frames for r in readers), progress)
     start = time.perf_counter()
     try:
         for shape, members in groups.items():
-            _correct_group([readers[k] for k in members], [writers[k] for k in members], shape, method,
-                           method_params, device, chunk_frames, units, summary, bar)
+            _correct_group([readers[k] for k in members], [writers[k] for k in members], estimators[shape],
+                           chunk_frames, units, summary, bar)
     finally:
         if bar is not None:
             bar.close()
@@ -172,10 +178,9 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     return summary
 
 
-def _correct_group(readers, writers, shape, method, params, device, chunk_frames, units, summary, bar):
-    num_frames, height, width = shape
-    batch = len(readers)
-    estimator = make_estimator(method, batch, height, width, device, **params)
+def _correct_group(readers, writers, estimator, chunk_frames, units, summary, bar):
+    num_frames, height, width = readers[0].shape
+    batch, device = len(readers), estimator.device
     infos = [SequenceSummary(r.name, w.folder, r.num_frames) for r, w in zip(readers, writers)]
     rough_raw = np.zeros(batch)
     rough_corr = np.zeros(batch)

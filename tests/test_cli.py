@@ -1,0 +1,53 @@
+"""The command line through a subprocess."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+
+def run_cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "nuc_warp", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_quick_start_corrects_the_bundled_sample(tmp_path):
+    result = run_cli("correct", "-o", "out", "--device", "cpu", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    files = os.listdir(tmp_path / "out")
+    assert len([f for f in files if f.startswith("frame_")]) == 102 and "parameters.exr" in files
+    assert "102 frames in, 102 written" in result.stdout
+    raw, corrected = (float(v) for v in result.stdout.split("raw ")[1].splitlines()[0].split(" corrected "))
+    assert corrected < 0.5 * raw  # measured: 0.0186 -> 0.0047
+
+
+@pytest.mark.parametrize("args,message", [
+    (["correct", "missing.npy", "-o", "o"], "no such file"),
+    (["correct", "bad.raw", "--shape", "7", "7", "-o", "o"], "whole frames"),
+    (["correct", "in.npy", "--lr", "-1", "-o", "o"], "step must be"),
+    (["correct", "in.npy", "--method", "kalman", "-o", "o"], "invalid choice"),
+    (["correct", "in.npy", "--window", "x", "-o", "o"], "invalid int"),
+    (["correct", "in.avi", "-o", "o"], "unknown format"),
+])
+def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
+    np.save(tmp_path / "in.npy", np.zeros((2, 8, 8), np.uint16))
+    (tmp_path / "bad.raw").write_bytes(b"\0" * 101)
+    (tmp_path / "in.avi").write_bytes(b"RIFF")
+    result = run_cli(*args, cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("nuc-warp: error:") and message in lines[0], result.stderr
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_simulate_then_correct(tmp_path):
+    result = run_cli("simulate", "sim.npy", "--frames", "20", "--shape", "24", "32", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    truth = np.load(tmp_path / "sim_truth.npz")
+    assert np.load(tmp_path / "sim.npy").shape == truth["scene"].shape == (20, 24, 32)
+    result = run_cli("correct", "sim.npy", "--bits", "14", "-o", "out", "--quiet", "--device", "cpu", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert len(os.listdir(tmp_path / "out")) == 21

@@ -1,0 +1,108 @@
+"""The correction driver and EXR outputs: round trip, metadata, refusals."""
+
+import os
+
+import numpy as np
+import pytest
+
+from nuc_warp import InputError, LMSEstimator, open_sequence
+from nuc_warp.correct import correct_sequences
+from nuc_warp.estimator import to_device_frames
+from nuc_warp.exr import read_exr, write_exr
+from nuc_warp.io import ArrayReader
+from nuc_warp.simulate import simulate_sequence
+
+
+def test_exr_round_trip_half_and_float(tmp_path, rng):
+    image = rng.uniform(0, 4000, (9, 13)).astype(np.float32)
+    for pixel_type, rtol in (("half", 2.0**-11), ("float", 0.0)):
+        path = str(tmp_path / f"{pixel_type}.exr")
+        write_exr(path, image, pixel_type=pixel_type, attributes={"nucwarp:method": "lms", "nucwarp:frame": 3,
+                                                                  "nucwarp:parameters": {"step": 0.1}})
+        pixels, attrs = read_exr(path)
+        assert pixels.shape == (9, 13, 1)
+        np.testing.assert_allclose(pixels[:, :, 0], image, rtol=rtol)
+        assert attrs["nucwarp:method"] == "lms" and attrs["nucwarp:frame"] == 3
+        assert attrs["nucwarp:parameters"] == '{"step": 0.1}'
+        assert attrs["compression"] == "zip"
+    assert not [f for f in os.listdir(tmp_path) if "partial" in f]
+
+
+def test_lossy_compression_needs_consent(tmp_path):
+    reader = ArrayReader(np.zeros((2, 4, 4), np.uint16), name="z")
+    with pytest.raises(InputError, match="lossy"):
+        correct_sequences([reader], str(tmp_path / "o"), device="cpu", compression="dwaa")
+    assert not (tmp_path / "o").exists()
+
+
+def simulated_reader(name, seed, frames=12):
+    sim = simulate_sequence(frames, 16, 20, seed=seed)
+    return ArrayReader(sim.frames, name=name, bits=14), sim
+
+
+def test_batch_run_writes_every_frame_with_metadata(tmp_path, device):
+    (ra, sim_a), (rb, _) = simulated_reader("a", 1), simulated_reader("b", 2)
+    out = tmp_path / "out"
+    summary = correct_sequences([ra, rb], str(out), device=device, method_params={"step": 0.1}, chunk_frames=5)
+    assert summary.frames_in == summary.frames_written == 24
+    for name in "ab":
+        files = sorted(os.listdir(out / name))
+        assert files == [f"frame_{k:06d}.exr" for k in range(12)] + ["parameters.exr"]
+    # the batched run equals a single-sequence run of the same estimator
+    est = LMSEstimator(1, 16, 20, device, step=0.1)
+    x = est.process(to_device_frames(sim_a.frames / np.float32(2**14 - 1), device)).numpy().reshape(12, 16, 20)
+    pixels, attrs = read_exr(str(out / "a" / "frame_000011.exr"))
+    np.testing.assert_allclose(pixels[:, :, 0], x[11] * (2**14 - 1), rtol=2.0**-10)
+    assert attrs["nucwarp:method"] == "lms" and attrs["nucwarp:frame"] == 11
+    assert attrs["nucwarp:version"] and attrs["nucwarp:units"] == "counts"
+    maps, mattrs = read_exr(str(out / "a" / "parameters.exr"))
+    assert mattrs["channelnames"] == ("gain", "offset")
+    g, o = est.gain.numpy().reshape(16, 20), est.offset.numpy().reshape(16, 20)
+    np.testing.assert_allclose(maps[:, :, 0], 1 / g, rtol=1e-6)
+    np.testing.assert_allclose(maps[:, :, 1], -o / g * (2**14 - 1), rtol=1e-5, atol=1e-3)
+    assert summary.sequences[0].roughness_corrected < summary.sequences[0].roughness_raw
+
+
+def test_existing_outputs_are_kept_without_overwrite(tmp_path):
+    reader, _ = simulated_reader("s", 3, frames=4)
+    out = tmp_path / "out"
+    correct_sequences([reader], str(out), device="cpu")
+    before = {f: os.path.getmtime(out / f) for f in os.listdir(out)}
+    with pytest.raises(InputError, match="exist already.*--overwrite"):
+        correct_sequences([reader], str(out), device="cpu")
+    assert {f: os.path.getmtime(out / f) for f in os.listdir(out)} == before
+    correct_sequences([reader], str(out), device="cpu", overwrite=True)
+
+
+def test_output_folder_equal_to_input_folder(tmp_path):
+    path = tmp_path / "seq.npy"
+    np.save(path, np.zeros((3, 8, 8), np.uint16))
+    with pytest.raises(InputError, match="is the folder of input"):
+        correct_sequences([open_sequence(str(path))], str(tmp_path), device="cpu")
+    assert os.listdir(tmp_path) == ["seq.npy"]
+
+
+def test_nan_input_writes_nothing(tmp_path):
+    frames = np.ones((40, 8, 8), np.float32)
+    frames[39, 0, 0] = np.inf  # in the last chunk: still refused before the first write
+    path = tmp_path / "in" / "f.npy"
+    path.parent.mkdir()
+    np.save(path, frames)
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match="non-finite"):
+        correct_sequences([open_sequence(str(path))], str(out), device="cpu", chunk_frames=8)
+    assert not out.exists() or not os.listdir(out)
+
+
+def test_duplicate_names_in_a_batch(tmp_path):
+    r1, _ = simulated_reader("same", 1, 3)
+    r2, _ = simulated_reader("same", 2, 3)
+    with pytest.raises(InputError, match="named 'same'"):
+        correct_sequences([r1, r2], str(tmp_path / "o"), device="cpu")
+
+
+def test_sequences_of_different_shapes_run_as_separate_batches(tmp_path):
+    r1, _ = simulated_reader("short", 1, 3)
+    r2, _ = simulated_reader("long", 2, 5)
+    summary = correct_sequences([r1, r2], str(tmp_path / "o"), device="cpu")
+    assert [s.frames_written for s in summary.sequences] == [3, 5]

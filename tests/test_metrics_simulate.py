@@ -1,0 +1,55 @@
+"""Roughness kernel, PSNR definition, and the simulator's truth."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from nuc_warp.metrics import fit_to_scene, psnr, roughness, roughness_numpy
+from nuc_warp.simulate import simulate_sequence
+
+
+def test_roughness_kernel_matches_numpy(device, rng):
+    images = rng.uniform(0.0, 1.0, (5, 13, 17)).astype(np.float32)
+    got = roughness(wp.array(images.ravel(), dtype=wp.float32, device=device), 13, 17)
+    np.testing.assert_allclose(got, roughness_numpy(images), rtol=1e-6)
+
+
+def test_roughness_of_known_images():
+    flat = np.full((1, 4, 5), 2.0)
+    assert roughness_numpy(flat)[0] == 0.0
+    ramp = np.tile(np.arange(5.0), (4, 1))[None]  # horizontal steps of 1: 4*4 / sum 40
+    assert roughness_numpy(ramp)[0] == pytest.approx(16 / 40)
+
+
+def test_psnr_ignores_global_gain_and_offset(rng):
+    scene = rng.uniform(0.2, 0.7, (16, 16))
+    assert psnr(3.0 * scene - 1.0, scene) > 200.0  # exact up to rounding
+    noisy = scene + rng.normal(0, 0.01, scene.shape)
+    expected = 20 * np.log10((scene.max() - scene.min()) / np.sqrt(np.mean((fit_to_scene(noisy, scene) - scene) ** 2)))
+    assert psnr(2.0 * noisy + 5.0, scene) == pytest.approx(expected)
+
+
+def test_simulated_frames_follow_the_detector_model():
+    sim = simulate_sequence(30, 20, 24, block_length=10, read_noise=0.0, bits=None, seed=3)
+    assert sim.gain.shape == (3, 20, 24) and sim.frames.shape == sim.scene.shape == (30, 20, 24)
+    for t in (0, 15, 29):
+        a, b = sim.truth_at(t)
+        np.testing.assert_allclose(sim.frames[t], a * sim.scene[t] + b, rtol=1e-5, atol=1e-6)
+    assert 0.04 < sim.gain[0].std() < 0.06 and 0.04 < sim.offset[0].std() < 0.06
+
+
+def test_simulated_drift_follows_phi():
+    """Block-to-block regression of the deviations recovers the full Phi."""
+    phi = np.array([[0.8, 0.1], [-0.2, 0.6]])
+    sim = simulate_sequence(200, 40, 50, block_length=1, phi=phi, drive_std=(0.01, 0.01), read_noise=0.0,
+                            bits=None, seed=5)
+    d = np.stack([sim.gain - 1.0, sim.offset - 0.05], axis=1).reshape(200, 2, -1)
+    x0 = d[:-1].transpose(1, 0, 2).reshape(2, -1)
+    x1 = d[1:].transpose(1, 0, 2).reshape(2, -1)
+    fit = (x1 @ x0.T) @ np.linalg.inv(x0 @ x0.T)
+    np.testing.assert_allclose(fit, phi, atol=0.02)
+
+
+def test_quantised_frames_are_counts():
+    sim = simulate_sequence(4, 8, 8, bits=12, seed=1)
+    assert sim.frames.dtype == np.uint16 and sim.frames.max() <= 4095 and sim.full_scale == 4095
