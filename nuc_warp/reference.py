@@ -63,21 +63,23 @@ def lms_step(y, gain, offset, step, radius=1, cross=False, adaptive=False):
 
 
 def lms_step_fast(y, gain, offset, step):
-    """The 3x3-box LMS step written for NumPy speed (shifted slices, no
-    padding copies of the state): the benchmark baseline."""
-    x = gain * y + offset
+    """The 3x3-box LMS step written for NumPy speed (one padded copy,
+    separable in-place sums): the benchmark baseline."""
+    x = gain * y
+    x += offset
+    padded = np.pad(x, ((0, 0), (1, 1), (1, 1)))
+    rows = padded[:, :, :-2] + padded[:, :, 1:-1]
+    rows += padded[:, :, 2:]
+    total = rows[:, :-2] + rows[:, 1:-1]
+    total += rows[:, 2:]
     h, w = x.shape[1:]
-    rows = x.copy()
-    rows[:, :, 1:] += x[:, :, :-1]
-    rows[:, :, :-1] += x[:, :, 1:]
-    total = rows.copy()
-    total[:, 1:] += rows[:, :-1]
-    total[:, :-1] += rows[:, 1:]
     cw = np.full(w, 3.0, dtype=x.dtype)
     cw[[0, -1]] = 2.0
     ch = np.full(h, 3.0, dtype=x.dtype)
     ch[[0, -1]] = 2.0
-    inv_count = 1.0 / (ch[:, None] * cw[None, :])
-    err = x - total * inv_count
-    step_err = step * err
-    return gain - step_err * y, offset - step_err, x
+    total *= 1.0 / (ch[:, None] * cw[None, :])
+    step_err = x - total
+    step_err *= step
+    new_gain = step_err * y
+    np.subtract(gain, new_gain, out=new_gain)
+    return new_gain, offset - step_err, x

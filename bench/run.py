@@ -1,0 +1,171 @@
+"""Kernel microbenchmarks of nuc-warp.
+
+    python bench/run.py [--device DEV] [--case NAME ...] [--size B H W ...] [--quick] [--json OUT]
+
+Each case times one estimator step (one frame of a batch of B sequences of
+H x W) after warm-up, with the device synchronised outside the timed region
+and the launches of one repetition back to back. Figures are reported as
+Mpixel*frames/s, effective bandwidth (the bytes the step must move, stated per
+case) and ratios to the NumPy implementation of the same update measured in
+the same run on the same machine (and to PyTorch eager on CUDA when torch is
+importable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import warp as wp  # noqa: E402
+
+wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING
+
+from nuc_warp.estimator import to_device_frames  # noqa: E402
+from nuc_warp.lms import LMSEstimator  # noqa: E402
+from nuc_warp.reference import lms_step_fast  # noqa: E402
+
+DEFAULT_SIZES = [(1, 512, 640), (16, 512, 640)]
+QUICK_SIZES = [(1, 512, 640)]
+
+
+def best_time(fn, repeats: int, inner: int, sync=lambda: None) -> float:
+    """Best over ``repeats`` of the mean time of ``inner`` back-to-back calls, s."""
+    fn()
+    sync()
+    best = float("inf")
+    for _ in range(repeats):
+        sync()
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        sync()
+        best = min(best, (time.perf_counter() - t0) / inner)
+    return best
+
+
+class Case:
+    """A benchmark case: ``warp_step`` and ``numpy_step`` do one frame."""
+
+    name = "case"
+    bytes_per_pixel = 0  # bytes a step must move per pixel (reads + writes)
+
+    def __init__(self, device, batch, height, width, rng):
+        self.device = wp.get_device(device)
+        self.shape = (batch, height, width)
+
+
+class LMSCase(Case):
+    """LMS step, 3x3 box: reads y, g, o; writes g, o, x (24 bytes/pixel)."""
+
+    name = "lms"
+    bytes_per_pixel = 24
+
+    def __init__(self, device, batch, height, width, rng):
+        super().__init__(device, batch, height, width, rng)
+        y = rng.uniform(0.2, 0.8, self.shape).astype(np.float32)
+        self.est = LMSEstimator(batch, height, width, self.device, step=0.05)
+        self.frames = to_device_frames(y, self.device)
+        self.corrected = wp.empty_like(self.frames)
+        self.y, self.g = y, np.ones_like(y)
+        self.o = np.zeros_like(y)
+
+    def warp_step(self):
+        self.est.step(self.frames, 0, self.corrected)
+
+    def numpy_step(self):
+        lms_step_fast(self.y, self.g, self.o, np.float32(0.05))
+
+    def torch_step(self):
+        if not hasattr(self, "_torch"):
+            import torch
+
+            dev = torch.device(str(self.device))
+            self._torch = [torch.from_numpy(a).to(dev) for a in (self.y, self.g, self.o)]
+        y, g, o = self._torch
+        x = g * y + o
+        import torch.nn.functional as F
+
+        total = F.avg_pool2d(F.pad(x[:, None], (1, 1, 1, 1)), 3, 1, divisor_override=1)[:, 0]
+        count = F.avg_pool2d(F.pad(torch.ones_like(x[:1, None]), (1, 1, 1, 1)), 3, 1, divisor_override=1)[:, 0]
+        err = x - total / count
+        return g - 0.05 * err * y, o - 0.05 * err, x
+
+
+CASES = {c.name: c for c in (LMSCase,)}
+
+
+def run(device: str, cases: list, sizes: list, quick: bool) -> dict:
+    rng = np.random.default_rng(0)
+    dev = wp.get_device(device)
+    sync = lambda: wp.synchronize_device(dev)  # noqa: E731
+    repeats, inner = (3, 5) if quick else (7, 20)
+    report = {"device": str(dev), "device_name": dev.name, "host": platform.processor() or platform.machine(),
+              "warp": wp.__version__, "numpy": np.__version__, "results": []}
+    torch = _torch_if_cuda(dev)
+    for name in cases:
+        for batch, height, width in sizes:
+            case = CASES[name](device, batch, height, width, rng)
+            pixels = batch * height * width
+            t_warp = best_time(case.warp_step, repeats, inner, sync)
+            t_numpy = best_time(case.numpy_step, repeats, max(1, inner // 4))
+            row = {"case": name, "shape": [batch, height, width], "warp_ms": t_warp * 1e3,
+                   "numpy_ms": t_numpy * 1e3, "speedup_vs_numpy": t_numpy / t_warp,
+                   "mpix_frames_per_s": pixels / t_warp / 1e6, "bytes_per_pixel": case.bytes_per_pixel,
+                   "effective_GBps": pixels * case.bytes_per_pixel / t_warp / 1e9}
+            if torch is not None and hasattr(case, "torch_step"):
+                t_torch = best_time(case.torch_step, repeats, inner, torch.cuda.synchronize)
+                row.update(torch_ms=t_torch * 1e3, speedup_vs_torch=t_torch / t_warp)
+            report["results"].append(row)
+            print(_format(row), flush=True)
+    return report
+
+
+def _torch_if_cuda(dev):
+    if not dev.is_cuda:
+        return None
+    try:
+        import torch
+    except ImportError:
+        return None
+    return torch if torch.cuda.is_available() else None
+
+
+def _format(row) -> str:
+    b, h, w = row["shape"]
+    text = (f"{row['case']:<6} ({b:>2}, {h}, {w})  warp {row['warp_ms']:8.3f} ms  numpy {row['numpy_ms']:8.3f} ms  "
+            f"x{row['speedup_vs_numpy']:5.2f} vs numpy  {row['mpix_frames_per_s']:8.1f} Mpix*frames/s  "
+            f"{row['effective_GBps']:7.1f} GB/s")
+    if "torch_ms" in row:
+        text += f"  torch {row['torch_ms']:.3f} ms (x{row['speedup_vs_torch']:.2f})"
+    return text
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default=None, help="cpu or cuda:N (default: cuda:0 when present)")
+    p.add_argument("--case", nargs="+", choices=sorted(CASES), default=sorted(CASES))
+    p.add_argument("--size", nargs=3, type=int, action="append", metavar=("B", "H", "W"))
+    p.add_argument("--quick", action="store_true", help="one size, few repetitions (< 1 min on CPU)")
+    p.add_argument("--json", help="write the report as JSON to this path")
+    args = p.parse_args(argv)
+    wp.init()
+    device = args.device or ("cuda:0" if wp.get_cuda_device_count() else "cpu")
+    sizes = [tuple(s) for s in args.size] if args.size else (QUICK_SIZES if args.quick else DEFAULT_SIZES)
+    print(f"nuc-warp bench on {device} ({wp.get_device(device).name}), warp {wp.__version__}")
+    report = run(device, args.case, sizes, args.quick)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
