@@ -32,5 +32,7 @@ _mount_source_kernels()
 from .errors import InputError  # noqa: E402
 from .io import open_sequence  # noqa: E402
 from .lms import LMSEstimator  # noqa: E402
+from .rls import RLSEstimator  # noqa: E402
+from .statistical import StatisticalEstimator  # noqa: E402
 
-__all__ = ["__version__", "InputError", "open_sequence", "LMSEstimator"]
+__all__ = ["__version__", "InputError", "open_sequence", "LMSEstimator", "RLSEstimator", "StatisticalEstimator"]

@@ -42,13 +42,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help=".npy, raw, multi-page TIFF, image glob/printf pattern or directory; sequences of the "
                         "same shape run as one batch")
     c.add_argument("-o", "--output", default="nuc_warp_out", help="output folder (default: nuc_warp_out)")
-    c.add_argument("--method", default="lms", choices=["lms"], help="estimator (default: lms)")
+    c.add_argument("--method", default="lms", choices=["lms", "rls", "statistical"],
+                   help="estimator (default: lms)")
     c.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
-    c.add_argument("--lr", type=float, default=0.05, help="LMS step eta for normalised frames (default 0.05)")
-    c.add_argument("--window", type=int, default=3, help="LMS window size k, odd (default 3)")
-    c.add_argument("--neighbourhood", choices=["box", "cross"], default="box",
-                   help="LMS window: k x k box, or cross (k=3: 4 neighbours)")
-    c.add_argument("--adaptive", action="store_true", help="LMS adaptive step eta/(1+local variance)")
+    c.add_argument("--window", type=int, help="LMS window (default 3) or RLS low-pass filter size (default 5), odd")
+    lms = c.add_argument_group("LMS")
+    lms.add_argument("--lr", type=float, default=0.05, help="step eta for normalised frames (default 0.05)")
+    lms.add_argument("--neighbourhood", choices=["box", "cross"], default="box",
+                     help="window: k x k box, or cross (k=3: 4 neighbours)")
+    lms.add_argument("--adaptive", action="store_true", help="adaptive step eta/(1+local variance)")
+    rls = c.add_argument_group("RLS")
+    rls.add_argument("--forgetting", type=float, default=0.995, help="forgetting factor lambda (default 0.995)")
+    rls.add_argument("--delta", type=float, default=1.0, help="P0 = delta*I (default 1)")
+    rls.add_argument("--filter", choices=["box", "gaussian"], default="box", help="low-pass filter (default box)")
+    rls.add_argument("--sigma", type=float, help="Gaussian filter std, pixels (default window/6)")
+    st = c.add_argument_group("statistical")
+    st.add_argument("--block", type=int, default=64, help="frames per block L (default 64)")
+    st.add_argument("--tmin", type=float, help="irradiance minimum, normalised units (default: estimated)")
+    st.add_argument("--tmax", type=float, help="irradiance maximum, normalised units (default: estimated)")
+    st.add_argument("--noise-var", type=float, default=0.0, help="read-noise variance, normalised units^2 (0)")
+    st.add_argument("--smoothing", type=float, default=0.0, help="blend with the previous block, in [0, 1) (0)")
+    st.add_argument("--noncausal", action="store_true",
+                    help="correct each block with its own estimate (reads the input twice)")
     c.add_argument("--chunk", type=int, default=32, help="frames per chunk (default 32)")
     c.add_argument("--float", dest="pixel_type", action="store_const", const="float", default="half",
                    help="write 32-bit float EXR (default: half)")
@@ -78,6 +93,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def method_parameters(args) -> dict:
+    """The chosen estimator's keyword parameters from the parsed options."""
+    if args.method == "lms":
+        return {"step": args.lr, "window": args.window or 3, "neighbourhood": args.neighbourhood,
+                "adaptive": args.adaptive}
+    if args.method == "rls":
+        return {"forgetting": args.forgetting, "delta": args.delta, "window": args.window or 5,
+                "filter": args.filter, "sigma": args.sigma}
+    return {"block": args.block, "t_min": args.tmin, "t_max": args.tmax, "noise_var": args.noise_var,
+            "smoothing": args.smoothing, "causal": not args.noncausal}
+
+
 def _run_correct(args) -> int:
     from .correct import correct_sequences
     from .io import open_sequence
@@ -91,8 +118,7 @@ def _run_correct(args) -> int:
         readers = [sample_reader()]
         print(f"no INPUT: correcting the bundled sample ({readers[0].name}, {readers[0].num_frames} frames)",
               file=sys.stderr)
-    params = {"step": args.lr, "window": args.window, "neighbourhood": args.neighbourhood,
-              "adaptive": args.adaptive}
+    params = method_parameters(args)
     summary = correct_sequences(readers, args.output, method=args.method, device=args.device, method_params=params,
                                 chunk_frames=args.chunk, pixel_type=args.pixel_type, compression=args.compression,
                                 allow_lossy=args.allow_lossy, units=args.units, overwrite=args.overwrite,

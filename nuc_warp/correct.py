@@ -24,10 +24,12 @@ from .exr import FrameWriter, check_compression, write_exr
 from .io import FrameReader
 from .lms import LMSEstimator
 from .metrics import roughness
+from .rls import RLSEstimator
+from .statistical import StatisticalEstimator
 
 log = logging.getLogger(__name__)
 
-ESTIMATORS = {"lms": LMSEstimator}
+ESTIMATORS = {"lms": LMSEstimator, "rls": RLSEstimator, "statistical": StatisticalEstimator}
 UNITS = ("counts", "normalized")
 
 
@@ -57,6 +59,7 @@ class SequenceSummary:
     frames_written: int = 0
     roughness_raw: float = 0.0
     roughness_corrected: float = 0.0
+    invalid_pixels: int | None = None
 
 
 @dataclass
@@ -81,8 +84,11 @@ class CorrectionSummary:
         return self.frames_in / self.seconds if self.seconds > 0 else 0.0
 
     def lines(self) -> list:
-        out = [f"{s.name}: {s.frames_written}/{s.frames_in} frames -> {s.output}; mean roughness "
-               f"raw {s.roughness_raw:.5f} corrected {s.roughness_corrected:.5f}" for s in self.sequences]
+        out = []
+        for s in self.sequences:
+            invalid = "" if s.invalid_pixels is None else f"; {s.invalid_pixels} pixel(s) without a valid gain"
+            out.append(f"{s.name}: {s.frames_written}/{s.frames_in} frames -> {s.output}; mean roughness "
+                       f"raw {s.roughness_raw:.5f} corrected {s.roughness_corrected:.5f}{invalid}")
         out.append(f"{self.method} on {self.device}: {self.frames_in} frames in, {self.frames_written} written, "
                    f"{self.seconds:.2f} s, {self.frames_per_second:.1f} frames/s")
         return out
@@ -121,7 +127,8 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
 
     Writes, per sequence: ``frame_NNNNNN.exr`` (one channel Y) and
     ``parameters.exr`` (channels gain, offset: the detector a and b in force
-    after the last frame, b in output units).
+    after the last frame, b in output units; the statistical method adds
+    ``invalid``, 1 where the last block gave no valid gain).
     """
     if not readers:
         raise InputError("no input sequence")
@@ -185,28 +192,49 @@ def _correct_group(readers, writers, estimator, chunk_frames, units, summary, ba
     rough_raw = np.zeros(batch)
     rough_corr = np.zeros(batch)
     host = np.empty((chunk_frames, batch, height, width), dtype=np.float32)
-    for start in range(0, num_frames, chunk_frames):
-        stop = min(start + chunk_frames, num_frames)
-        n = stop - start
+
+    def load(start, stop):
         for b, r in enumerate(readers):
-            host[:n, b] = r.read(start, stop)
-        frames = to_device_frames(host[:n], device)
-        corrected = estimator.process(frames)
-        rough_raw += roughness(frames, height, width).reshape(n, batch).sum(axis=0)
-        rough_corr += roughness(corrected, height, width).reshape(n, batch).sum(axis=0)
-        out = corrected.numpy().reshape(n, batch, height, width)
-        for b, (r, w) in enumerate(zip(readers, writers)):
-            scale = r.full_scale if units == "counts" else 1.0
-            for t in range(n):
-                w.write(start + t, out[t, b] * scale)
-            infos[b].frames_written = w.written
-        if bar is not None:
-            bar.update(n * batch)
+            host[: stop - start, b] = r.read(start, stop)
+        return to_device_frames(host[: stop - start], device)
+
+    span = estimator.lookahead or num_frames
+    for first in range(0, num_frames, span):
+        last = min(first + span, num_frames)
+        if estimator.lookahead:
+            # non-causal: the block's moments first, then its frames corrected
+            # with its own estimate (the input is read twice)
+            for start in range(first, last, chunk_frames):
+                estimator.accumulate(load(start, min(start + chunk_frames, last)))
+            if last - first < estimator.lookahead:
+                estimator.finish()
+        for start in range(first, last, chunk_frames):
+            stop = min(start + chunk_frames, last)
+            n = stop - start
+            frames = load(start, stop)
+            corrected = estimator.correct(frames) if estimator.lookahead else estimator.process(frames)
+            rough_raw += roughness(frames, height, width).reshape(n, batch).sum(axis=0)
+            rough_corr += roughness(corrected, height, width).reshape(n, batch).sum(axis=0)
+            out = corrected.numpy().reshape(n, batch, height, width)
+            for b, (r, w) in enumerate(zip(readers, writers)):
+                scale = r.full_scale if units == "counts" else 1.0
+                for t in range(n):
+                    w.write(start + t, out[t, b] * scale)
+                infos[b].frames_written = w.written
+            if bar is not None:
+                bar.update(n * batch)
+    estimator.finish()
     gain, offset = estimator.parameter_maps()
+    invalid = estimator.invalid_mask()
     for b, (r, w) in enumerate(zip(readers, writers)):
         scale = r.full_scale if units == "counts" else 1.0
-        write_exr(os.path.join(w.folder, "parameters.exr"), np.stack([gain[b], offset[b] * scale], axis=-1),
-                  pixel_type="float", compression=w.compression, channels=("gain", "offset"),
+        planes, channels = [gain[b], offset[b] * scale], ["gain", "offset"]
+        if invalid is not None:
+            planes.append(invalid[b].astype(np.float32))
+            channels.append("invalid")
+            infos[b].invalid_pixels = int(invalid[b].sum())
+        write_exr(os.path.join(w.folder, "parameters.exr"), np.stack(planes, axis=-1), pixel_type="float",
+                  compression=w.compression, channels=tuple(channels),
                   attributes={**w.attributes, "nucwarp:frames": num_frames})
         infos[b].roughness_raw = rough_raw[b] / num_frames
         infos[b].roughness_corrected = rough_corr[b] / num_frames

@@ -85,6 +85,19 @@ class Estimator:
                 self._notify()
         return corrected
 
+    @property
+    def lookahead(self) -> int:
+        """Frames the driver must feed to ``accumulate`` before correcting them
+        with ``correct`` (0: ``process`` corrects causally, frame by frame)."""
+        return 0
+
+    def finish(self) -> None:
+        """End of the sequence (the statistical method uses a partial block)."""
+
+    def invalid_mask(self):
+        """(B, H, W) uint8 of pixels without a valid estimate, or None."""
+        return None
+
     def detector_parameters(self) -> tuple:
         """(a, b): detector gain and offset implied by the correction, as
         wp.array float32 (B*H*W,) (scratch buffers, overwritten on the next

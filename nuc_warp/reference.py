@@ -83,3 +83,55 @@ def lms_step_fast(y, gain, offset, step):
     new_gain = step_err * y
     np.subtract(gain, new_gain, out=new_gain)
     return new_gain, offset - step_err, x
+
+
+def lowpass(image, taps):
+    """Separable filter of ``image`` (B, H, W) with 1D ``taps``, weights
+    renormalised over the taps inside the image (kernels/filters.py)."""
+    r = len(taps) // 2
+
+    def along(a, axis):
+        n = a.shape[axis]
+        out = np.zeros_like(a)
+        norm = np.zeros(n, dtype=a.dtype)
+        for t in range(-r, r + 1):
+            lo, hi = max(0, -t), min(n, n - t)
+            src = [slice(None)] * 3
+            dst = [slice(None)] * 3
+            src[axis], dst[axis] = slice(lo + t, hi + t), slice(lo, hi)
+            out[tuple(dst)] += taps[t + r] * a[tuple(src)]
+            norm[lo:hi] += taps[t + r]
+        shape = [1, 1, 1]
+        shape[axis] = n
+        return out / norm.reshape(shape)
+
+    return along(along(image, 2), 1)
+
+
+def rls_step(y, state, taps, forgetting, p_min, p_max):
+    """One RLS step (kernels/rls.py). ``state`` = (g, o, p11, p12, p22),
+    returned updated, with the corrected frame: (state', x)."""
+    g, o, p11, p12, p22 = state
+    x = g * y + o
+    d = lowpass(x, taps)
+    q1 = p11 * y + p12
+    q2 = p12 * y + p22
+    den = np.maximum(forgetting + y * q1 + q2, 1e-12)
+    e = d - x
+    g = g + q1 / den * e
+    o = o + q2 / den * e
+    n11 = np.clip((p11 - q1 * q1 / den) / forgetting, p_min, p_max)
+    n22 = np.clip((p22 - q2 * q2 / den) / forgetting, p_min, p_max)
+    bound = np.sqrt(n11 * n22) * 0.999999
+    n12 = np.clip((p12 - q1 * q2 / den) / forgetting, -bound, bound)
+    return (g, o, n11, n12, n22), x
+
+
+def block_estimate(frames, t_min, t_max, noise_var=0.0):
+    """(a, b, valid) of the statistical algorithm from one block (L, ...) in
+    float64: unbiased variance, a = sqrt(12 max(s^2 - sigma_v^2, 0))/(Tmax - Tmin)."""
+    f = np.asarray(frames, dtype=np.float64)
+    mean = f.mean(axis=0)
+    var = f.var(axis=0, ddof=1)
+    a = np.sqrt(12.0 * np.maximum(var - noise_var, 0.0)) / (t_max - t_min)
+    return a, mean - a * 0.5 * (t_min + t_max), var > noise_var

@@ -30,6 +30,8 @@ def test_quick_start_corrects_the_bundled_sample(tmp_path):
     (["correct", "in.npy", "--method", "kalman", "-o", "o"], "invalid choice"),
     (["correct", "in.npy", "--window", "x", "-o", "o"], "invalid int"),
     (["correct", "in.avi", "-o", "o"], "unknown format"),
+    (["correct", "in.npy", "--method", "statistical", "--tmin", "0.5", "-o", "o"], "both --tmin and --tmax"),
+    (["correct", "in.npy", "--method", "rls", "--forgetting", "2", "-o", "o"], "forgetting factor"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
     np.save(tmp_path / "in.npy", np.zeros((2, 8, 8), np.uint16))
@@ -48,6 +50,9 @@ def test_simulate_then_correct(tmp_path):
     assert result.returncode == 0, result.stderr
     truth = np.load(tmp_path / "sim_truth.npz")
     assert np.load(tmp_path / "sim.npy").shape == truth["scene"].shape == (20, 24, 32)
-    result = run_cli("correct", "sim.npy", "--bits", "14", "-o", "out", "--quiet", "--device", "cpu", cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
-    assert len(os.listdir(tmp_path / "out")) == 21
+    for method, extra in (("lms", []), ("rls", ["--forgetting", "0.99", "--filter", "gaussian"]),
+                          ("statistical", ["--block", "8", "--noncausal"])):
+        result = run_cli("correct", "sim.npy", "--bits", "14", "-o", method, "--quiet", "--device", "cpu",
+                         "--method", method, *extra, cwd=tmp_path)
+        assert result.returncode == 0, result.stderr
+        assert len(os.listdir(tmp_path / method)) == 21 and f"{method} on cpu" in result.stdout

@@ -56,10 +56,11 @@ def test_batch_run_writes_every_frame_with_metadata(tmp_path, device):
     assert attrs["nucwarp:method"] == "lms" and attrs["nucwarp:frame"] == 11
     assert attrs["nucwarp:version"] and attrs["nucwarp:units"] == "counts"
     maps, mattrs = read_exr(str(out / "a" / "parameters.exr"))
-    assert mattrs["channelnames"] == ("gain", "offset")
+    names = mattrs["channelnames"]
+    assert sorted(names) == ["gain", "offset"]
     g, o = est.gain.numpy().reshape(16, 20), est.offset.numpy().reshape(16, 20)
-    np.testing.assert_allclose(maps[:, :, 0], 1 / g, rtol=1e-6)
-    np.testing.assert_allclose(maps[:, :, 1], -o / g * (2**14 - 1), rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(maps[:, :, names.index("gain")], 1 / g, rtol=1e-6)
+    np.testing.assert_allclose(maps[:, :, names.index("offset")], -o / g * (2**14 - 1), rtol=1e-5, atol=1e-3)
     assert summary.sequences[0].roughness_corrected < summary.sequences[0].roughness_raw
 
 
@@ -106,3 +107,27 @@ def test_sequences_of_different_shapes_run_as_separate_batches(tmp_path):
     r2, _ = simulated_reader("long", 2, 5)
     summary = correct_sequences([r1, r2], str(tmp_path / "o"), device="cpu")
     assert [s.frames_written for s in summary.sequences] == [3, 5]
+
+
+@pytest.mark.parametrize("causal", [True, False])
+def test_statistical_method_through_the_driver(tmp_path, device, causal):
+    sim = simulate_sequence(50, 12, 16, scene="uniform", seed=9)
+    counts = sim.frames.copy()
+    counts[:, 2, 3] = 0  # a dead pixel
+    reader = ArrayReader(counts, name="u", bits=14)
+    out = tmp_path / "o"
+    summary = correct_sequences([reader], str(out), method="statistical", device=device,
+                                method_params={"block": 20, "t_min": 0.2, "t_max": 0.7, "causal": causal},
+                                chunk_frames=7)
+    assert summary.frames_written == 50 and summary.sequences[0].invalid_pixels == 1
+    maps, attrs = read_exr(str(out / "parameters.exr"))
+    assert sorted(attrs["channelnames"]) == ["gain", "invalid", "offset"]  # EXR orders channels by name
+    invalid = maps[:, :, attrs["channelnames"].index("invalid")]
+    assert invalid[2, 3] == 1.0 and invalid.sum() == 1.0
+    first, _ = read_exr(str(out / "frame_000000.exr"))
+    y0 = counts[0].astype(np.float32)
+    if causal:  # the first block is corrected with the identity
+        np.testing.assert_allclose(first[:, :, 0], y0, rtol=2.0**-10)
+    else:  # ... or with its own estimate
+        assert np.abs(first[:, :, 0] - y0).max() > 10.0
+    assert all(np.isfinite(read_exr(str(out / f"frame_{k:06d}.exr"))[0]).all() for k in range(50))

@@ -1,0 +1,167 @@
+"""Driver of the statistical block NUC algorithm (Hayat, Torres et al. 1999)."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .errors import InputError
+from .estimator import Estimator
+from .kernels import block_stats as block_kernels
+
+
+class StatisticalEstimator(Estimator):
+    """Per-pixel mean and variance over blocks of L frames give (a, b) under a
+    uniform irradiance in [Tmin, Tmax]; the correction is ``(y - b)/a``.
+
+    Args:
+        batch, height, width, device: see ``Estimator``; the parameters are
+            sampled once per block, when it ends.
+        block: L, frames per block (>= 2).
+        t_min, t_max: the irradiance range in normalised units. If either is
+            None, both are estimated from the first block assuming the array's
+            average detector is the identity (mean a = 1, mean b = 0):
+            (Tmin + Tmax)/2 = mean over pixels of the block means, and
+            Tmax - Tmin = sqrt(12 * (median over pixels of s^2 - sigma_v^2)).
+            The correction then equalises every pixel to the array's average
+            response.
+        noise_var: sigma_v^2 in normalised units^2 (default 0; measure it on a
+            flat-field sequence with ``temporal_noise_variance``).
+        smoothing: s in [0, 1): each block's estimate is blended with the
+            previous one, a <- s*a_prev + (1 - s)*a_block.
+        causal: correct block k with the estimate of block k-1 (one pass,
+            the first block stays uncorrected, a = 1, b = 0). Otherwise the
+            driver reads each block twice and corrects it with its own estimate.
+        min_gain: smallest a accepted as valid (default 1e-3).
+
+    Pixels whose block variance does not exceed sigma_v^2 (dead, saturated or
+    static) get no valid gain: they keep the previous block's estimate (the
+    identity before any valid block), are flagged in ``invalid`` and counted
+    in ``invalid_counts``; their corrected output stays finite.
+
+    Attributes:
+        gain, offset: correction g = 1/a, o = -b/a, wp.array float32 (B*H*W,).
+        detector_gain, detector_offset: a, b, wp.array float32 (B*H*W,).
+        invalid: wp.array int32 (B*H*W,), 1 where the last block was invalid.
+        invalid_counts: invalid pixels of each finished block, per sequence.
+    """
+
+    method = "statistical"
+
+    def __init__(self, batch, height, width, device=None, *, block: int = 64, t_min: float | None = None,
+                 t_max: float | None = None, noise_var: float = 0.0, smoothing: float = 0.0, causal: bool = True,
+                 min_gain: float = 1e-3):
+        # one parameter sample per block, taken when the block ends
+        super().__init__(batch, height, width, device, sample_every=0)
+        if block < 2:
+            raise InputError(f"block length must be >= 2 frames, got {block}")
+        if (t_min is None) != (t_max is None):
+            raise InputError("give both --tmin and --tmax, or neither (estimated from the data)")
+        if t_min is not None and not t_max > t_min:
+            raise InputError(f"tmax must be > tmin, got tmin={t_min} tmax={t_max}")
+        if not noise_var >= 0:
+            raise InputError(f"noise variance must be >= 0, got {noise_var}")
+        if not 0 <= smoothing < 1:
+            raise InputError(f"smoothing must be in [0, 1), got {smoothing}")
+        self.block = int(block)
+        self.t_min = None if t_min is None else float(t_min)
+        self.t_max = None if t_max is None else float(t_max)
+        self.estimate_range = t_min is None
+        self.noise_var, self.smoothing = float(noise_var), float(smoothing)
+        self.causal, self.min_gain = bool(causal), float(min_gain)
+        n, dev = self.num_pixels, self.device
+        self.gain = wp.ones(n, dtype=wp.float32, device=dev)
+        self.offset = wp.zeros(n, dtype=wp.float32, device=dev)
+        self.detector_gain = wp.ones(n, dtype=wp.float32, device=dev)
+        self.detector_offset = wp.zeros(n, dtype=wp.float32, device=dev)
+        self.shift = wp.zeros(n, dtype=wp.float32, device=dev)
+        self.mean = wp.zeros(n, dtype=wp.float32, device=dev)
+        self.m2 = wp.zeros(n, dtype=wp.float32, device=dev)
+        self.estimated = wp.zeros(n, dtype=wp.int32, device=dev)
+        self.invalid = wp.zeros(n, dtype=wp.int32, device=dev)
+        self.invalid_counts = []
+        self.in_block = 0
+
+    @property
+    def parameters(self) -> dict:
+        return {"block": self.block, "t_min": self.t_min, "t_max": self.t_max, "noise_var": self.noise_var,
+                "smoothing": self.smoothing, "causal": self.causal}
+
+    @property
+    def lookahead(self) -> int:
+        """Frames the driver must accumulate before correcting them (0: causal)."""
+        return 0 if self.causal else self.block
+
+    def step(self, frames, frame_offset, corrected):
+        self._accumulate(frames, frame_offset, corrected, write=True)
+
+    def accumulate(self, frames: wp.array) -> None:
+        """Non-causal first pass: add a chunk to the block moments only."""
+        for t in range(frames.shape[0] // self.num_pixels):
+            self._accumulate(frames, t * self.num_pixels, frames, write=False)
+            self.frames_seen += 1
+
+    def correct(self, frames: wp.array, corrected: wp.array | None = None) -> wp.array:
+        """Non-causal second pass: correct a chunk with the current estimate."""
+        from .kernels import parameters as parameter_kernels
+
+        corrected = wp.empty_like(frames) if corrected is None else corrected
+        for t in range(frames.shape[0] // self.num_pixels):
+            wp.launch(parameter_kernels.apply_correction, self.num_pixels,
+                      inputs=[frames, t * self.num_pixels, self.gain, self.offset], outputs=[corrected],
+                      device=self.device)
+        return corrected
+
+    def finish(self) -> None:
+        """End of the sequence: a partial last block of >= 2 frames is used."""
+        if self.in_block >= 2:
+            self._finish_block()
+        self.in_block = 0
+
+    def _accumulate(self, frames, frame_offset, corrected, write):
+        self.in_block += 1
+        wp.launch(block_kernels.accumulate_moments, self.num_pixels,
+                  inputs=[frames, frame_offset, float(self.in_block), self.gain, self.offset, int(write)],
+                  outputs=[self.shift, self.mean, self.m2, corrected], device=self.device)
+        if self.in_block == self.block:
+            self._finish_block()
+
+    def _finish_block(self):
+        n = float(self.in_block)
+        if self.t_min is None:
+            self.t_min, self.t_max = self._estimate_range(n)
+        wp.launch(block_kernels.finish_block, self.num_pixels,
+                  inputs=[n, self.t_min, self.t_max, self.noise_var, self.min_gain, self.smoothing, self.shift,
+                          self.mean, self.m2],
+                  outputs=[self.detector_gain, self.detector_offset, self.gain, self.offset, self.estimated,
+                           self.invalid], device=self.device)
+        self.invalid_counts.append(self.invalid.numpy().reshape(self.batch, -1).sum(axis=1))
+        self.in_block = 0
+        self._notify()
+
+    def _estimate_range(self, n: float) -> tuple:
+        mean = self.shift.numpy().astype(np.float64) + self.mean.numpy()
+        signal = self.m2.numpy().astype(np.float64) / (n - 1.0) - self.noise_var
+        live = signal > 0
+        if not live.any():
+            raise InputError("cannot estimate Tmin/Tmax: no pixel varies above the noise in the first block; "
+                             "give --tmin and --tmax")
+        width = float(np.sqrt(12.0 * np.median(signal[live])))
+        center = float(mean[live].mean())
+        return center - 0.5 * width, center + 0.5 * width
+
+    def detector_parameters(self) -> tuple:
+        return self.detector_gain, self.detector_offset
+
+    def invalid_mask(self) -> np.ndarray:
+        """(B, H, W) uint8, 1 where the last block gave no valid gain."""
+        return self.invalid.numpy().reshape(self.batch, self.height, self.width).astype(np.uint8)
+
+
+def temporal_noise_variance(frames: np.ndarray) -> float:
+    """sigma_v^2 from a flat-field (static, uniform) sequence (T, H, W) in
+    normalised units: the mean over pixels of the temporal variance."""
+    f = np.asarray(frames, dtype=np.float64)
+    if f.ndim != 3 or f.shape[0] < 2:
+        raise InputError(f"need a flat-field sequence (T >= 2, H, W), got shape {f.shape}")
+    return float(f.var(axis=0, ddof=1).mean())

@@ -1,0 +1,78 @@
+"""RLS kernels against the NumPy reference, P guards, and RLS on a moving scene."""
+
+import numpy as np
+import pytest
+
+from nuc_warp import RLSEstimator
+from nuc_warp.estimator import to_device_frames
+from nuc_warp.metrics import mean_psnr
+from nuc_warp.reference import lowpass, rls_step
+from nuc_warp.rls import filter_taps
+from nuc_warp.simulate import simulate_sequence
+
+
+def state_of(est, shape):
+    return [a.numpy().reshape(shape) for a in (est.gain, est.offset, est.p11, est.p12, est.p22)]
+
+
+@pytest.mark.parametrize("window,kind", [(5, "box"), (9, "gaussian")])
+def test_rls_matches_numpy_over_many_frames(device, rng, window, kind):
+    n, b, h, w = 40, 2, 13, 19
+    frames = rng.uniform(0.1, 0.9, (n, b, h, w)).astype(np.float32)
+    est = RLSEstimator(b, h, w, device, forgetting=0.98, delta=2.0, window=window, filter=kind)
+    corrected = est.process(to_device_frames(frames, device)).numpy().reshape(n, b, h, w)
+    taps = filter_taps(window, kind)
+    ones, zeros = np.ones((b, h, w), np.float32), np.zeros((b, h, w), np.float32)
+    state = (ones, zeros, 2.0 * ones, zeros, 2.0 * ones)
+    xs = []
+    for t in range(n):
+        state, x = rls_step(frames[t], state, taps, np.float32(0.98), est.p_min, est.p_max)
+        xs.append(x)
+    xs = np.stack(xs)
+    assert np.abs(corrected - xs).max() / np.abs(xs).max() <= 1e-5
+    for got, ref in zip(state_of(est, (b, h, w)), state):
+        assert np.abs(got - ref).max() / np.abs(ref).max() <= 1e-5
+    assert np.abs(state[1]).max() > 1e-2  # the offsets moved
+
+
+def test_lowpass_reference_is_the_renormalised_2d_filter(rng):
+    image = rng.uniform(0, 1, (1, 6, 7))
+    taps = filter_taps(3, "box")
+    got = lowpass(image, taps)
+    # corner: mean of the 2x2 inside block; centre: mean of the 3x3 block
+    assert got[0, 0, 0] == pytest.approx(image[0, :2, :2].mean())
+    assert got[0, 3, 3] == pytest.approx(image[0, 2:5, 2:5].mean())
+
+
+def test_p_stays_positive_definite_and_bounded_on_a_static_scene(device):
+    """lambda = 0.9 on 600 identical frames: unguarded, P would grow as 0.9^-600."""
+    frame = np.linspace(0.2, 0.8, 12 * 16, dtype=np.float32).reshape(1, 12, 16)
+    est = RLSEstimator(1, 12, 16, device, forgetting=0.9, delta=1.0, window=3)
+    frames = to_device_frames(np.repeat(frame[None], 600, axis=0), device)
+    corrected = est.process(frames).numpy()
+    g, o, p11, p12, p22 = state_of(est, (12, 16))
+    assert np.isfinite(corrected).all() and np.isfinite(g).all() and np.isfinite(o).all()
+    assert p11.max() <= est.p_max and p22.max() <= est.p_max
+    assert (p11 * p22 - p12 * p12 > 0).all()
+    assert p11.max() == pytest.approx(est.p_max)  # the bound was reached: the guard was exercised
+
+
+def test_rls_removes_fixed_pattern_noise_on_a_moving_scene(device):
+    sim = simulate_sequence(300, 48, 64, gain_spread=0.05, offset_spread=0.05, drive_std=(0.0, 0.0), seed=7)
+    frames = sim.frames.astype(np.float32) / sim.full_scale
+    est = RLSEstimator(1, 48, 64, device, forgetting=0.995, window=5)
+    corrected = est.process(to_device_frames(frames, device)).numpy().reshape(frames.shape)
+    last = slice(250, 300)
+    psnr_raw = mean_psnr(frames[last], sim.scene[last])
+    psnr_corr = mean_psnr(corrected[last], sim.scene[last])
+    # measured on CPU: 20.4 -> 34.8 dB
+    assert psnr_corr > psnr_raw + 10.0, (psnr_raw, psnr_corr)
+
+
+def test_bad_rls_parameters():
+    from nuc_warp import InputError
+
+    for kw in ({"forgetting": 0.0}, {"forgetting": 1.5}, {"delta": -1.0}, {"window": 4}, {"filter": "median"},
+               {"window": 99}):
+        with pytest.raises(InputError):
+            RLSEstimator(1, 32, 32, "cpu", **kw)

@@ -1,0 +1,105 @@
+"""Statistical block algorithm: moments vs float64, recovery of a and b, masks."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from nuc_warp import InputError, StatisticalEstimator
+from nuc_warp.estimator import collect_history, to_device_frames
+from nuc_warp.kernels import block_stats
+from nuc_warp.reference import block_estimate
+from nuc_warp.simulate import simulate_sequence
+
+
+def test_float32_moments_match_float64_over_4000_frames(device, rng):
+    """16-bit counts with a large mean and a small spread: the hard case for
+    float32 sums of y and y^2."""
+    n_frames, n = 4000, 257
+    counts = np.clip(np.rint(rng.normal(40000.0, 30.0, (n_frames, n))), 0, 65535).astype(np.uint16)
+    y = counts.astype(np.float32) / np.float32(65535)
+    frames = wp.array(y.ravel(), dtype=wp.float32, device=device)
+    shift = wp.zeros(n, dtype=wp.float32, device=device)
+    mean = wp.zeros(n, dtype=wp.float32, device=device)
+    m2 = wp.zeros(n, dtype=wp.float32, device=device)
+    ones = wp.ones(n, dtype=wp.float32, device=device)
+    for t in range(n_frames):
+        wp.launch(block_stats.accumulate_moments, n, inputs=[frames, t * n, float(t + 1), ones, ones, 0],
+                  outputs=[shift, mean, m2, frames], device=device)
+    y64 = counts.astype(np.float64) / 65535
+    var32 = m2.numpy().astype(np.float64) / (n_frames - 1)
+    mean32 = shift.numpy().astype(np.float64) + mean.numpy()
+    np.testing.assert_allclose(mean32, y64.mean(axis=0), rtol=1e-7)  # < 0.005 counts
+    np.testing.assert_allclose(var32, y64.var(axis=0, ddof=1), rtol=1e-4)
+    # what naive float32 sums would give: far off (shows why Welford is used)
+    s1 = np.zeros(n, np.float32)
+    s2 = np.zeros(n, np.float32)
+    for row in y:
+        s1 += row
+        s2 += row * row
+    naive = (s2 - s1 * s1 / np.float32(n_frames)) / np.float32(n_frames - 1)
+    assert np.abs(naive - y64.var(axis=0, ddof=1)).max() > 10 * np.abs(var32 - y64.var(axis=0, ddof=1)).max()
+
+
+def test_recovers_true_gain_and_offset_on_uniform_irradiance(device):
+    t_min, t_max = 0.2, 0.7
+    sim = simulate_sequence(2000, 32, 40, scene="uniform", scene_range=(t_min, t_max), gain_spread=0.05,
+                            offset_spread=0.05, drive_std=(0.0, 0.0), read_noise=0.002, seed=11)
+    frames = sim.frames.astype(np.float32) / np.float32(sim.full_scale)
+    est = StatisticalEstimator(1, 32, 40, device, block=2000, t_min=t_min, t_max=t_max, noise_var=0.002**2)
+    est.process(to_device_frames(frames, device))
+    a, b = est.parameter_maps()
+    a_ref, b_ref, _ = block_estimate(frames, t_min, t_max, 0.002**2)
+    np.testing.assert_allclose(a[0], a_ref, rtol=1e-3)  # kernel vs float64 NumPy
+    np.testing.assert_allclose(b[0], b_ref, atol=1e-3)
+    # vs the truth: sampling error of a variance over 2000 uniform frames ~ 1 %
+    err_a, err_b = np.abs(a[0] - sim.gain[0]), np.abs(b[0] - sim.offset[0])
+    assert err_a.mean() < 0.01 and np.quantile(err_a, 0.99) < 0.03, (err_a.mean(), err_a.max())
+    assert err_b.mean() < 0.006 and np.quantile(err_b, 0.99) < 0.015, (err_b.mean(), err_b.max())
+
+
+def test_dead_and_saturated_pixels_are_masked_and_stay_finite(device):
+    sim = simulate_sequence(128, 16, 20, scene="uniform", scene_range=(0.2, 0.7), seed=3)
+    frames = sim.frames.astype(np.float32) / np.float32(sim.full_scale)
+    frames[:, 3, 4] = 0.0  # dead
+    frames[:, 7, 9] = 1.0  # saturated
+    est = StatisticalEstimator(1, 16, 20, device, block=64, t_min=0.2, t_max=0.7)
+    corrected = est.process(to_device_frames(frames, device)).numpy().reshape(frames.shape)
+    mask = est.invalid_mask()[0]
+    assert mask[3, 4] == 1 and mask[7, 9] == 1 and mask.sum() == 2
+    assert [c.tolist() for c in est.invalid_counts] == [[2], [2]]
+    assert np.isfinite(corrected).all()
+    a, b = est.parameter_maps()
+    assert a[0, 3, 4] == 1.0 and b[0, 3, 4] == 0.0  # identity kept: no valid block yet
+
+
+def test_noncausal_pass_and_history_once_per_block(device):
+    sim = simulate_sequence(60, 12, 14, scene="uniform", seed=4)
+    frames = to_device_frames(sim.frames / np.float32(sim.full_scale), device)
+    est = StatisticalEstimator(1, 12, 14, device, block=30, t_min=0.2, t_max=0.7, causal=False)
+    history = collect_history(est)
+    assert est.lookahead == 30
+    est.accumulate(frames)
+    assert len(history) == 2
+    corrected = est.correct(frames).numpy().reshape(60, 12, 14)
+    a, b = history[-1]
+    y = sim.frames[0] / np.float32(sim.full_scale)
+    np.testing.assert_allclose(corrected[0], (y - b[0]) / a[0], rtol=1e-5, atol=1e-6)
+
+
+def test_estimated_range_equalises_the_pixels(device):
+    sim = simulate_sequence(1000, 16, 20, scene="uniform", scene_range=(0.3, 0.6), seed=8, read_noise=0.0)
+    frames = sim.frames.astype(np.float32) / np.float32(sim.full_scale)
+    est = StatisticalEstimator(1, 16, 20, device, block=500, causal=False)
+    est.accumulate(to_device_frames(frames[:500], device))
+    corrected = est.correct(to_device_frames(frames[:500], device)).numpy().reshape(500, 16, 20)
+    # every pixel now has the same mean and spread (up to sampling error)
+    assert corrected.mean(axis=0).std() < 0.004
+    assert corrected.std(axis=0).std() / corrected.std(axis=0).mean() < 0.01
+    assert est.t_max - est.t_min == pytest.approx(0.3, rel=0.05)
+
+
+def test_bad_statistical_parameters():
+    for kw in ({"block": 1}, {"t_min": 0.5}, {"t_min": 0.5, "t_max": 0.4}, {"noise_var": -1.0},
+               {"smoothing": 1.0}):
+        with pytest.raises(InputError):
+            StatisticalEstimator(1, 8, 8, "cpu", **kw)
