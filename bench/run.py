@@ -31,7 +31,9 @@ wp.config.log_level = wp.LOG_WARNING
 
 from nuc_warp.estimator import to_device_frames  # noqa: E402
 from nuc_warp.lms import LMSEstimator  # noqa: E402
-from nuc_warp.reference import lms_step_fast  # noqa: E402
+from nuc_warp.reference import lms_step_fast, rls_step  # noqa: E402
+from nuc_warp.rls import RLSEstimator, filter_taps  # noqa: E402
+from nuc_warp.statistical import StatisticalEstimator  # noqa: E402
 
 DEFAULT_SIZES = [(1, 512, 640), (16, 512, 640)]
 QUICK_SIZES = [(1, 512, 640)]
@@ -100,7 +102,59 @@ class LMSCase(Case):
         return g - 0.05 * err * y, o - 0.05 * err, x
 
 
-CASES = {c.name: c for c in (LMSCase,)}
+class RLSCase(Case):
+    """RLS step, 5x5 box filter: reads y, g, o, P (3); writes g, o, P (3), x
+    (48 bytes/pixel; the row-filtered intermediate is extra traffic)."""
+
+    name = "rls"
+    bytes_per_pixel = 48
+
+    def __init__(self, device, batch, height, width, rng):
+        super().__init__(device, batch, height, width, rng)
+        y = rng.uniform(0.2, 0.8, self.shape).astype(np.float32)
+        self.est = RLSEstimator(batch, height, width, self.device, window=5)
+        self.frames = to_device_frames(y, self.device)
+        self.corrected = wp.empty_like(self.frames)
+        ones, zeros = np.ones_like(y), np.zeros_like(y)
+        self.y, self.state, self.taps = y, (ones, zeros, ones, zeros, ones), filter_taps(5)
+
+    def warp_step(self):
+        self.est.step(self.frames, 0, self.corrected)
+
+    def numpy_step(self):
+        rls_step(self.y, self.state, self.taps, np.float32(0.995), 1e-9, 1e4)
+
+
+class BlockStatsCase(Case):
+    """Statistical method, per-frame part: shifted Welford moments plus the
+    correction; reads y, g, o, shift, mean, m2; writes mean, m2, x (36 bytes/pixel)."""
+
+    name = "block_stats"
+    bytes_per_pixel = 36
+
+    def __init__(self, device, batch, height, width, rng):
+        super().__init__(device, batch, height, width, rng)
+        y = rng.uniform(0.2, 0.8, self.shape).astype(np.float32)
+        self.est = StatisticalEstimator(batch, height, width, self.device, block=1 << 30, t_min=0.2, t_max=0.8)
+        self.frames = to_device_frames(y, self.device)
+        self.corrected = wp.empty_like(self.frames)
+        self.y = y
+        self.np_state = [y.copy(), np.zeros_like(y), np.zeros_like(y), np.ones_like(y), np.zeros_like(y), 1.0]
+
+    def warp_step(self):
+        self.est.step(self.frames, 0, self.corrected)
+
+    def numpy_step(self):
+        shift, mean, m2, g, o, count = self.np_state
+        d = self.y - shift
+        delta = d - mean
+        mean += delta / np.float32(count)
+        m2 += delta * (d - mean)
+        self.np_state[5] = count + 1.0
+        return g * self.y + o
+
+
+CASES = {c.name: c for c in (LMSCase, RLSCase, BlockStatsCase)}
 
 
 def run(device: str, cases: list, sizes: list, quick: bool) -> dict:
