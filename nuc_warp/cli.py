@@ -76,6 +76,28 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_input_options(c)
 
+    m = sub.add_parser("model", help="fit and validate the generalized Gauss-Markov model (Table 1 report)",
+                       description="Run the estimators on INPUT (default: the bundled sample), fit Phi, G and the "
+                                   "noise variances to each parameter history, and write report.md/.json, EXR "
+                                   "maps and PNG figures.")
+    m.add_argument("input", nargs="?", metavar="INPUT")
+    m.add_argument("-o", "--output", default="nuc_warp_model", help="output folder (default: nuc_warp_model)")
+    m.add_argument("--methods", default="lms,rls,statistical", help="comma-separated (default: all three)")
+    m.add_argument("--estimator", choices=["centered", "raw"], default="centered",
+                   help="correlation estimator (default centered; raw = the paper's eq. 12/13)")
+    m.add_argument("--centre", choices=["population", "pixel"], default="population",
+                   help="mean removed by the centered estimator (default population)")
+    m.add_argument("--sample-every", type=int, default=1, help="LMS/RLS frames per parameter sample (default 1)")
+    m.add_argument("--block", type=int, default=16, help="statistical block length L (default 16)")
+    m.add_argument("--lr", type=float, default=0.05, help="LMS step (default 0.05)")
+    m.add_argument("--forgetting", type=float, default=0.995, help="RLS forgetting factor (default 0.995)")
+    m.add_argument("--truth", help="a simulate *_truth.npz: use its true scene as T(n) in the MSE")
+    m.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
+    m.add_argument("--chunk", type=int, default=32, help="frames per chunk (default 32)")
+    m.add_argument("--overwrite", action="store_true", help="replace an existing report")
+    m.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_input_options(m)
+
     s = sub.add_parser("simulate", help="write a simulated raw sequence with known truth (.npy + _truth.npz)")
     s.add_argument("output", metavar="OUT.npy")
     s.add_argument("--frames", type=int, default=200)
@@ -125,6 +147,37 @@ def _run_correct(args) -> int:
                                 progress=not args.quiet)
     for line in summary.lines():
         print(line)
+    return 0
+
+
+def _run_model(args) -> int:
+    from .io import open_sequence
+    from .report import run_model, write_report
+    from .sample import sample_reader
+
+    if args.input:
+        reader = open_sequence(args.input, shape=args.shape, dtype=args.dtype, header_bytes=args.header_bytes,
+                               frame_header_bytes=args.frame_header_bytes, bits=args.bits,
+                               full_scale=args.full_scale)
+    else:
+        reader = sample_reader()
+        print(f"no INPUT: modelling the bundled sample ({reader.name}, {reader.num_frames} frames)", file=sys.stderr)
+    scene = None
+    if args.truth:
+        if not os.path.exists(args.truth):
+            raise InputError(f"{args.truth}: no such file")
+        with np.load(args.truth) as z:
+            scene = z["scene"]
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    params = {"lms": {"step": args.lr}, "rls": {"forgetting": args.forgetting}, "statistical": {"block": args.block}}
+    report = run_model(reader, methods=methods, estimator=args.estimator, centre=args.centre, device=args.device,
+                       sample_every=args.sample_every, method_params=params, scene=scene, chunk_frames=args.chunk,
+                       progress=not args.quiet)
+    from .report import markdown
+
+    write_report(report, args.output, overwrite=args.overwrite)
+    print(markdown({k: v for k, v in report.items() if not k.startswith("_")}))
+    print(f"wrote {args.output}/report.md, report.json, model_<method>.exr, figure_corrected.png, roughness.png")
     return 0
 
 
@@ -178,9 +231,8 @@ def main(argv=None) -> int:
     try:
         args = build_parser().parse_args(argv)
         _init_warp_quietly()
-        if args.command == "correct":
-            return _run_correct(args)
-        return _run_simulate(args)
+        runners = {"correct": _run_correct, "model": _run_model, "simulate": _run_simulate}
+        return runners[args.command](args)
     except InputError as exc:
         print(f"nuc-warp: error: {exc}", file=sys.stderr)
         return 2
