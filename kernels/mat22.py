@@ -1,6 +1,11 @@
-"""Closed-form 2x2 algebra per pixel: the transition matrix Phi = R(1) R(0)^-1,
-its eigenvalues, and the driving-noise model of the generalized Gauss-Markov
-model X(k+1) = Phi X(k) + G W(k).
+"""Closed-form 2x2 algebra per pixel: the transition matrix, its eigenvalues,
+and the driving-noise model of the generalized Gauss-Markov model
+X(k+1) = Phi X(k) + G W(k).
+
+With the paper's R_ij(l) = E[X_i(k) X_j(k+l)] (eq. 12), R(1) = E[X(k) X(k+1)']
+= R(0) Phi', so Phi = R(1)' R(0)^-1. The paper's eq. 10, Phi = R(1) R(0)^-1,
+holds only for R(1) defined the other way round, E[X(k+1) X(k)'] (the two
+agree when R(1) is symmetric, as for the paper's LMS and RLS rows).
 
 Stationary Sigma = R(0); Q = Sigma - Phi Sigma Phi' = G E[WW'] G' with
 G = [[1, g12], [0, 1]] and E[WW'] = diag(s_wa, s_wb) (the UDU' factorisation):
@@ -56,7 +61,7 @@ def fit_transition(
         r0, r1: correlations R(0), R(1), float64 2x2 (N,).
         mean: E[X] per pixel, float64 vec2 (N,).
         max_condition: R(0) with a larger condition number is flagged singular.
-        phi: Phi = R(1) R(0)^-1 (zero where flagged singular).
+        phi: Phi = R(1)' R(0)^-1 (zero where flagged singular).
         eigenvalues: (re1, im1, re2, im2) of Phi, |lambda1| >= |lambda2|.
         spectral_radius, determinant: max |lambda| and det Phi.
         q, g12, noise_var, drive_mean: Q, G's g12, (s_wa, s_wb) and E[W].
@@ -72,7 +77,7 @@ def fit_transition(
         flag = flag | 1
     else:
         inv = wp.mat22d(s[1, 1], -s[0, 1], -s[1, 0], s[0, 0]) / det_s
-        f = r1[p] * inv
+        f = wp.transpose(r1[p]) * inv
     phi[p] = f
 
     half_tr = wp.float64(0.5) * (f[0, 0] + f[1, 1])

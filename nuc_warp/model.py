@@ -2,7 +2,9 @@
 
 From an estimator's parameter history X(k) = [a, b] per pixel, accumulated on
 the device without storing the history (``CorrelationAccumulator``), fit
-X(k+1) = Phi X(k) + G W(k) per pixel and for the whole array (``fit_model``),
+X(k+1) = Phi X(k) + G W(k) per pixel and for the whole array (``fit_model``;
+Phi = R(1)' R(0)^-1 with the paper's R_ij(1) = E[X_i(k) X_j(k+1)], see
+kernels/mat22.py),
 and validate it by the a priori prediction MSE of the raw frames
 (``run_model``, two passes over the data: fit, then predict).
 

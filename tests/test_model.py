@@ -1,0 +1,173 @@
+"""The generalized Gauss-Markov model: accumulation, fitting, bias, the paper's numbers."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import warp as wp
+
+from nuc_warp import StatisticalEstimator
+from nuc_warp.estimator import to_device_frames
+from nuc_warp.model import FLAGS, CorrelationAccumulator, fit_model, fit_transition, reconstruct_q
+from nuc_warp.simulate import gauss_markov_parameters, simulate_sequence
+
+PAPER_PHI = {"lms": [[0.5026, -0.5026], [-0.5026, 0.5026]], "rls": [[0.8834, -0.7384], [-0.7384, 0.8835]],
+             "statistical": [[0.6031, -0.5505], [-0.1252, 0.1548]]}
+PAPER_ABS_DET = {"lms": 7.59e-9, "rls": 0.2353, "statistical": 0.0244}
+
+
+def accumulate(a, b, device, chunk=None):
+    """Feed a history (K, ...) of a and b to an accumulator, ``chunk`` samples per call."""
+    k = a.shape[0]
+    acc = CorrelationAccumulator(a[0].size, device)
+    chunk = chunk or k
+    for s in range(0, k, chunk):
+        acc.add(wp.array(a[s:s + chunk].astype(np.float32).ravel(), dtype=wp.float32, device=device),
+                wp.array(b[s:s + chunk].astype(np.float32).ravel(), dtype=wp.float32, device=device))
+    return acc
+
+
+def test_phi_from_the_true_history_of_a_full_phi(device):
+    phi = np.array([[0.8, 0.15], [-0.2, 0.6]])
+    rng = np.random.default_rng(21)
+    a, b = gauss_markov_parameters(200, 40, 50, rng, phi=phi, g12=0.3, drive_std=(0.01, 0.02), mean=(1.0, 0.05),
+                                   spread=(0.03, 0.05))
+    fit = fit_model(accumulate(a, b, device, chunk=7), "centered", "population")
+    np.testing.assert_allclose(fit["array"]["phi"], phi, atol=0.03)
+    # G and the driving noise: Q = G diag(s^2) G' with g12 = 0.3, s = (0.01, 0.02)
+    assert fit["array"]["g12"] == pytest.approx(0.3, abs=0.05)
+    np.testing.assert_allclose(np.sqrt(fit["array"]["noise_var"]), [0.01, 0.02], rtol=0.1)
+    assert fit["array"]["spectral_radius"] < 1 and fit["array"]["flags"] == 0
+
+
+def test_raw_vs_centered_bias_on_an_ar1(device):
+    """True alpha = 0.9, mean [1, 0], 30 blocks: raw ~ 1.00, population-centred
+    ~ 0.90, pixel-centred ~ 0.80 (short-history bias)."""
+    rng = np.random.default_rng(5)
+    a, b = gauss_markov_parameters(30, 64, 64, rng, phi=[[0.9, 0.0], [0.0, 0.9]], drive_std=(0.02, 0.02),
+                                   mean=(1.0, 0.0), spread=(0.046, 0.046))
+    acc = accumulate(a, b, device)
+    raw = fit_model(acc, "raw")["array"]["phi"][0, 0]
+    population = fit_model(acc, "centered", "population")["array"]["phi"][0, 0]
+    pixel = fit_model(acc, "centered", "pixel")["array"]["phi"][0, 0]
+    assert raw == pytest.approx(1.0, abs=0.01)
+    assert population == pytest.approx(0.90, abs=0.02)
+    assert pixel == pytest.approx(0.80, abs=0.03)
+
+
+def test_accumulation_stays_accurate_over_1e5_steps(device):
+    """Float64 shifted moments vs float64 NumPy over 100 000 samples."""
+    rng = np.random.default_rng(8)
+    k, n = 100_000, 8
+    x = np.empty((k, 2, n))
+    x[0] = rng.normal(0, 0.05, (2, n))
+    for t in range(1, k):
+        x[t] = 0.95 * x[t - 1] + rng.normal(0, 0.01, (2, n))
+    x[:, 0] += 1.0  # gain around 1: large mean, small spread
+    x = x.astype(np.float32).astype(np.float64)
+    acc = accumulate(x[:, 0], x[:, 1], device, chunk=5000)
+    assert acc.count == k
+    for est, centre in (("raw", "population"), ("centered", "pixel")):
+        r0, r1, mean, _ = acc.correlations(est, centre)
+        xc = x - (x.mean(axis=0) if est == "centered" else 0.0)
+        ref0 = np.einsum("kin,kjn->nij", xc, xc) / k
+        ref1 = np.einsum("kin,kjn->nij", xc[:-1], xc[1:]) / (k - 1)
+        np.testing.assert_allclose(r0, ref0, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(r1, ref1, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(mean, x.mean(axis=0).T, rtol=1e-12)
+
+
+def test_phi_from_the_statistical_estimators_history(device):
+    """Uniform irradiance, per-block drift by a full Phi: the statistical
+    estimator's history gives Phi within +-0.1."""
+    phi = np.array([[0.7, 0.2], [-0.3, 0.5]])
+    block, blocks = 1000, 40
+    sim = simulate_sequence(block * blocks, 12, 16, block_length=block, phi=phi, drive_std=(0.08, 0.08),
+                            mean=(1.0, 0.3), gain_spread=0.1, offset_spread=0.1, read_noise=0.0, bits=None,
+                            scene="uniform", scene_range=(0.2, 0.5), seed=13)
+    est = StatisticalEstimator(1, 12, 16, device, block=block, t_min=0.2, t_max=0.5)
+    acc = CorrelationAccumulator(est.num_pixels, device)
+    est.observers.append(acc.observer)
+    for s in range(0, sim.frames.shape[0], 4000):
+        est.process(to_device_frames(sim.frames[s:s + 4000], device))
+    assert acc.count == blocks
+    fit = fit_model(acc, "centered", "population")
+    np.testing.assert_allclose(fit["array"]["phi"], phi, atol=0.1)
+
+
+def test_paper_table1_abs_det_and_stability():
+    n = len(PAPER_PHI)
+    eye = np.tile(np.eye(2), (n, 1, 1))
+    phis = np.array(list(PAPER_PHI.values()))
+    fit = fit_transition(eye, phis.transpose(0, 2, 1), np.zeros((n, 2)))  # R(0) = I: Phi = R(1)'
+    np.testing.assert_allclose(fit["phi"], phis, atol=1e-15)
+    for k, name in enumerate(PAPER_PHI):
+        # The printed entries carry 4 decimals (+-5e-5 each), so det from them is
+        # known to 5e-5 * sum|entries| (RLS: 0.235249 from the printed digits).
+        bound = 5e-5 * np.abs(PAPER_PHI[name]).sum()
+        assert abs(abs(fit["determinant"][k]) - PAPER_ABS_DET[name]) <= bound
+    assert fit["spectral_radius"][0] > 1.0  # Phi of LMS: eigenvalue 1.0052, unstable despite det ~ 0
+    assert fit["flags"][0] & FLAGS["unstable"]
+    assert fit["spectral_radius"][1] == pytest.approx(0.8834 + 0.7384, abs=1e-3)
+
+
+def test_per_pixel_algebra_matches_numpy(device, rng):
+    n = 500
+    a = rng.normal(0, 1, (n, 2, 2))
+    r0 = a @ a.transpose(0, 2, 1) + 0.5 * np.eye(2)  # well-conditioned SPD
+    r1 = rng.normal(0, 0.5, (n, 2, 2))
+    mean = rng.normal(0, 1, (n, 2))
+    fit = fit_transition(r0, r1, mean, device)
+    phi = r1.transpose(0, 2, 1) @ np.linalg.inv(r0)  # R(1) = E[X(k) X(k+1)'] = R(0) Phi'
+
+    np.testing.assert_allclose(fit["phi"], phi, rtol=1e-10, atol=1e-12)
+    ev = np.sort_complex(np.linalg.eigvals(phi))
+    np.testing.assert_allclose(np.sort_complex(fit["eigenvalues"]), ev, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(fit["spectral_radius"], np.abs(ev).max(axis=1), rtol=1e-10)
+    np.testing.assert_allclose(fit["determinant"], np.linalg.det(phi), rtol=1e-9, atol=1e-12)
+    q = r0 - phi @ r0 @ phi.transpose(0, 2, 1)
+    np.testing.assert_allclose(fit["q"], q, rtol=1e-9, atol=1e-12)
+    psd = (fit["flags"] & FLAGS["q_not_psd"]) == 0
+    for k in np.flatnonzero(psd)[:50]:  # G diag(s^2) G' reproduces Q
+        np.testing.assert_allclose(reconstruct_q(fit["g12"][k], fit["noise_var"][k]), q[k], atol=1e-6)
+    assert psd.any() and (~psd).any()
+    eq = (np.linalg.eigvalsh(q) >= 0).all(axis=1)
+    np.testing.assert_array_equal(psd, eq)
+    g = np.stack([np.array([[1.0, -g], [0.0, 1.0]]) for g in fit["g12"]])
+    drive = np.einsum("nij,nj->ni", g, mean - np.einsum("nij,nj->ni", phi, mean))
+    np.testing.assert_allclose(fit["drive_mean"], drive, rtol=1e-9, atol=1e-12)
+
+
+def test_singular_pixels_are_flagged(device):
+    r0 = np.array([[[1.0, 1.0], [1.0, 1.0]], [[1.0, 0.0], [0.0, 1e-14]], [[2.0, 0.1], [0.1, 1.0]]])
+    r1 = np.full((3, 2, 2), 0.3)
+    fit = fit_transition(r0, r1, np.zeros((3, 2)), device)
+    singular = (fit["flags"] & FLAGS["singular"]) != 0
+    np.testing.assert_array_equal(singular, [True, True, False])
+    assert (fit["phi"][:2] == 0).all()
+
+
+def test_model_cli_report(tmp_path):
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-m", "nuc_warp", "simulate", "sim.npy", "--frames", "60", "--shape",
+                             "24", "32"], cwd=tmp_path, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    result = subprocess.run([sys.executable, "-m", "nuc_warp", "model", "sim.npy", "--bits", "14", "--truth",
+                             "sim_truth.npz", "--block", "10", "-o", "rep", "--quiet", "--device", "cpu"],
+                            cwd=tmp_path, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    files = set(os.listdir(tmp_path / "rep"))
+    assert {"report.json", "report.md", "figure_corrected.png", "roughness.png", "model_lms.exr",
+            "model_rls.exr", "model_statistical.exr"} <= files
+    report = json.load(open(tmp_path / "rep" / "report.json"))
+    for name in ("lms", "rls", "statistical"):
+        r = report["methods"][name]
+        phi = np.array(r["phi"])
+        assert r["abs_det"] == pytest.approx(abs(np.linalg.det(phi)), rel=1e-9)
+        assert r["spectral_radius"] == pytest.approx(np.abs(np.linalg.eigvals(phi)).max(), rel=1e-9)
+        assert r["mse"]["generalized"] > 0 and 0 < r["nmse"]["generalized"] < 10
+    assert report["methods"]["statistical"]["samples"] == 6
+    assert "| lms |" in open(tmp_path / "rep" / "report.md").read()
