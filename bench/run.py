@@ -87,15 +87,14 @@ class LMSCase(Case):
         lms_step_fast(self.y, self.g, self.o, np.float32(0.05))
 
     def torch_step(self):
-        if not hasattr(self, "_torch"):
-            import torch
+        import torch
+        import torch.nn.functional as F
 
+        if not hasattr(self, "_torch"):
             dev = torch.device(str(self.device))
             self._torch = [torch.from_numpy(a).to(dev) for a in (self.y, self.g, self.o)]
         y, g, o = self._torch
         x = g * y + o
-        import torch.nn.functional as F
-
         total = F.avg_pool2d(F.pad(x[:, None], (1, 1, 1, 1)), 3, 1, divisor_override=1)[:, 0]
         count = F.avg_pool2d(F.pad(torch.ones_like(x[:1, None]), (1, 1, 1, 1)), 3, 1, divisor_override=1)[:, 0]
         err = x - total / count
@@ -157,6 +156,23 @@ class BlockStatsCase(Case):
 CASES = {c.name: c for c in (LMSCase, RLSCase, BlockStatsCase)}
 
 
+def copy_bandwidth(dev, nbytes: int = 1 << 28) -> float:
+    """Device-to-device copy rate of a large buffer, GB/s (bytes read + written)."""
+    src = wp.zeros(nbytes // 4, dtype=wp.float32, device=dev)
+    dst = wp.empty_like(src)
+    t = best_time(lambda: wp.copy(dst, src), 5, 10, lambda: wp.synchronize_device(dev))
+    return 2 * nbytes / t / 1e9
+
+
+def graph_step_time(case, dev, steps: int = 20, repeats: int = 7) -> float:
+    """Per-step time of ``steps`` steps captured as one CUDA graph, s."""
+    case.warp_step()
+    with wp.ScopedCapture(device=dev) as capture:
+        for _ in range(steps):
+            case.warp_step()
+    return best_time(lambda: wp.capture_launch(capture.graph), repeats, 1, lambda: wp.synchronize_device(dev)) / steps
+
+
 def run(device: str, cases: list, sizes: list, quick: bool) -> dict:
     rng = np.random.default_rng(0)
     dev = wp.get_device(device)
@@ -165,6 +181,9 @@ def run(device: str, cases: list, sizes: list, quick: bool) -> dict:
     report = {"device": str(dev), "device_name": dev.name, "host": platform.processor() or platform.machine(),
               "warp": wp.__version__, "numpy": np.__version__, "results": []}
     torch = _torch_if_cuda(dev)
+    if dev.is_cuda:
+        report["copy_GBps"] = copy_bandwidth(dev)
+        print(f"device-to-device copy: {report['copy_GBps']:.0f} GB/s (read + write)", flush=True)
     for name in cases:
         for batch, height, width in sizes:
             case = CASES[name](device, batch, height, width, rng)
@@ -175,6 +194,10 @@ def run(device: str, cases: list, sizes: list, quick: bool) -> dict:
                    "numpy_ms": t_numpy * 1e3, "speedup_vs_numpy": t_numpy / t_warp,
                    "mpix_frames_per_s": pixels / t_warp / 1e6, "bytes_per_pixel": case.bytes_per_pixel,
                    "effective_GBps": pixels * case.bytes_per_pixel / t_warp / 1e9}
+            if dev.is_cuda:
+                t_graph = graph_step_time(case, dev)
+                row.update(graph_ms=t_graph * 1e3, graph_GBps=pixels * case.bytes_per_pixel / t_graph / 1e9,
+                           graph_fraction_of_copy=pixels * case.bytes_per_pixel / t_graph / 1e9 / report["copy_GBps"])
             if torch is not None and hasattr(case, "torch_step"):
                 t_torch = best_time(case.torch_step, repeats, inner, torch.cuda.synchronize)
                 row.update(torch_ms=t_torch * 1e3, speedup_vs_torch=t_torch / t_warp)
@@ -198,6 +221,8 @@ def _format(row) -> str:
     text = (f"{row['case']:<6} ({b:>2}, {h}, {w})  warp {row['warp_ms']:8.3f} ms  numpy {row['numpy_ms']:8.3f} ms  "
             f"x{row['speedup_vs_numpy']:5.2f} vs numpy  {row['mpix_frames_per_s']:8.1f} Mpix*frames/s  "
             f"{row['effective_GBps']:7.1f} GB/s")
+    if "graph_ms" in row:
+        text += f"  graph {row['graph_ms']:.4f} ms ({row['graph_GBps']:.0f} GB/s, {row['graph_fraction_of_copy']:.0%} of copy)"
     if "torch_ms" in row:
         text += f"  torch {row['torch_ms']:.3f} ms (x{row['speedup_vs_torch']:.2f})"
     return text
