@@ -15,14 +15,14 @@ mean is taken over the window pixels inside the image. With the adaptive step
 ``eta = step / (1 + var)``, ``var`` is the variance of the raw frame over the
 window plus the centre.
 
-Two kernels compute the same step (a test holds them to each other and to
-NumPy):
+Two kernels compute the same step (tests hold both to NumPy):
 
-* ``update_lms_pixels``: one thread per pixel, any radius. Coalesced on CUDA.
-* ``update_lms_rows``: one thread per image row walking along it with a
-  sliding 3-column window, radius 1 only. Warp's CPU backend runs a launch as
-  one serial loop, so recomputing the 9 neighbours per pixel costs 3x the
-  loads; sliding column sums compute each column of 3 once.
+* ``update_lms_pixels``: one thread per pixel, any radius; coalesced flat
+  indexing on CUDA.
+* ``update_lms_image``: one thread per image running vectorisable C++ row
+  loops (a ``wp.func_native`` snippet), radius 1, for Warp's CPU backend,
+  which runs a launch as one serial loop. Column sums of 3 rows are formed
+  once per column instead of recomputing 9 neighbours per pixel.
 """
 
 import warp as wp
@@ -118,8 +118,103 @@ def update_lms_pixels(
     corrected[frame_offset + p] = x
 
 
-@wp.kernel
-def update_lms_rows(
+# One image per call: the row loops below are plain C++ that clang
+# auto-vectorises. Warp 1.19 does not vectorise the loops of its own CPU code
+# ("loop not vectorized: cannot identify array bounds"), which leaves a Warp
+# kernel at about NumPy's speed on the CPU; see bench/. Per row: pass 1 writes
+# the centre-row x and the 3-row column sums into scratch, pass 2 forms the
+# window mean from them and updates the state. Edge columns use the general
+# ``update`` lambda, interior columns a branch-free loop.
+LMS_IMAGE_CPP = r"""
+    const int W = width;
+    for (int i = 0; i < height; ++i) {
+            const long row = ((long)image * height + i) * W;
+            const float* __restrict yc = frames.data + frame_offset + row;
+            const float* __restrict gc = gain_in.data + row;
+            const float* __restrict oc = offset_in.data + row;
+            const bool has_up = i > 0, has_dn = i < height - 1;
+            const float* __restrict yu = has_up ? yc - W : yc;
+            const float* __restrict gu = has_up ? gc - W : gc;
+            const float* __restrict ou = has_up ? oc - W : oc;
+            const float* __restrict yd = has_dn ? yc + W : yc;
+            const float* __restrict gd = has_dn ? gc + W : gc;
+            const float* __restrict od = has_dn ? oc + W : oc;
+            const float wu = has_up ? 1.0f : 0.0f, wd = has_dn ? 1.0f : 0.0f;
+            float* __restrict xs = scratch.data + (long)image * 4 * W;
+            float* __restrict cs = xs + W;
+            float* __restrict cy = cs + W;
+            float* __restrict cyy = cy + W;
+            float* __restrict go = gain_out.data + row;
+            float* __restrict oo = offset_out.data + row;
+            float* __restrict xo = corrected.data + frame_offset + row;
+            for (int j = 0; j < W; ++j) {
+                const float x = gc[j] * yc[j] + oc[j];
+                xs[j] = x;
+                cs[j] = x + wu * (gu[j] * yu[j] + ou[j]) + wd * (gd[j] * yd[j] + od[j]);
+        }
+        if (adaptive) {
+            for (int j = 0; j < W; ++j) {
+                cy[j] = yc[j] + wu * yu[j] + wd * yd[j];
+                cyy[j] = yc[j] * yc[j] + wu * yu[j] * yu[j] + wd * yd[j] * yd[j];
+            }
+        }
+        const float rows_in = 1.0f + wu + wd;
+        // one pixel: left/right neighbour columns weighted wl, wr (0 at the edges)
+        auto update = [&](int j, int jl, int jr, float wl, float wr) {
+            float total, count, sy = 0.0f, syy = 0.0f, n = 1.0f;
+            if (cross) {
+                total = wl * xs[jl] + wr * xs[jr] + (cs[j] - xs[j]);
+                count = rows_in - 1.0f + wl + wr;
+                if (adaptive) { sy = cy[j] + wl * yc[jl] + wr * yc[jr];
+                                syy = cyy[j] + wl * yc[jl] * yc[jl] + wr * yc[jr] * yc[jr]; n = count + 1.0f; }
+            } else {
+                total = wl * cs[jl] + cs[j] + wr * cs[jr];
+                count = rows_in * (1.0f + wl + wr);
+                if (adaptive) { sy = wl * cy[jl] + cy[j] + wr * cy[jr];
+                                syy = wl * cyy[jl] + cyy[j] + wr * cyy[jr]; n = count; }
+            }
+            float eta = step;
+            if (adaptive) {
+                const float mean = sy / n;
+                const float v = syy / n - mean * mean; const float var = v > 0.0f ? v : 0.0f;
+                eta = step / (1.0f + var);
+            }
+            const float x = xs[j];
+            const float err = x - total / count;
+            go[j] = gc[j] - eta * err * yc[j];
+            oo[j] = oc[j] - eta * err;
+            xo[j] = x;
+        };
+        update(0, 0, W > 1 ? 1 : 0, 0.0f, W > 1 ? 1.0f : 0.0f);
+        if (adaptive) {
+            for (int j = 1; j < W - 1; ++j) update(j, j - 1, j + 1, 1.0f, 1.0f);
+        } else if (cross) {
+            // interior, fixed step: a branch-free loop the compiler vectorises
+            const float inv = 1.0f / (rows_in + 1.0f);
+            for (int j = 1; j < W - 1; ++j) {
+                const float x = xs[j];
+                const float err = x - (xs[j - 1] + xs[j + 1] + cs[j] - x) * inv;
+                go[j] = gc[j] - step * err * yc[j];
+                oo[j] = oc[j] - step * err;
+                xo[j] = x;
+            }
+        } else {
+            const float inv = 1.0f / (3.0f * rows_in);
+            for (int j = 1; j < W - 1; ++j) {
+                const float x = xs[j];
+                const float err = x - (cs[j - 1] + cs[j] + cs[j + 1]) * inv;
+                go[j] = gc[j] - step * err * yc[j];
+                oo[j] = oc[j] - step * err;
+                xo[j] = x;
+            }
+        }
+        if (W > 1) update(W - 1, W - 2, W - 1, 1.0f, 0.0f);
+    }
+"""
+
+
+@wp.func_native(LMS_IMAGE_CPP)
+def lms_image_cpp(
     frames: wp.array(dtype=wp.float32),
     frame_offset: int,
     gain_in: wp.array(dtype=wp.float32),
@@ -129,98 +224,33 @@ def update_lms_rows(
     cross: int,
     step: float,
     adaptive: int,
+    image: int,
+    scratch: wp.array(dtype=wp.float32),
+    gain_out: wp.array(dtype=wp.float32),
+    offset_out: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+): ...
+
+
+@wp.kernel
+def update_lms_image(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    gain_in: wp.array(dtype=wp.float32),
+    offset_in: wp.array(dtype=wp.float32),
+    height: int,
+    width: int,
+    cross: int,
+    step: float,
+    adaptive: int,
+    scratch: wp.array(dtype=wp.float32),
     gain_out: wp.array(dtype=wp.float32),
     offset_out: wp.array(dtype=wp.float32),
     corrected: wp.array(dtype=wp.float32),
 ):
-    """The same step as ``update_lms_pixels`` with radius 1, one thread per
-    image row; launch over B*H. Arguments as in ``update_lms_pixels``."""
-    r = wp.tid()
-    i = r % height
-    row = r * width
-    f = frame_offset
-    # rows above/below, clamped to this row with weight 0 at the image edge
-    up = row
-    w_up = float(0.0)
-    if i > 0:
-        up = row - width
-        w_up = 1.0
-    dn = row
-    w_dn = float(0.0)
-    if i < height - 1:
-        dn = row + width
-        w_dn = 1.0
-    rows_in = 1.0 + w_up + w_dn
-
-    # column j-1 ("prev"), j ("cur"), j+1 ("next"): centre-row raw/state and
-    # 3-row sums of x, y, y^2
-    y_cur = frames[f + row]
-    g_cur = gain_in[row]
-    o_cur = offset_in[row]
-    x_cur = g_cur * y_cur + o_cur
-    yu = frames[f + up]
-    yd = frames[f + dn]
-    c_cur = x_cur + w_up * (gain_in[up] * yu + offset_in[up]) + w_dn * (gain_in[dn] * yd + offset_in[dn])
-    cy_cur = y_cur + w_up * yu + w_dn * yd
-    cyy_cur = y_cur * y_cur + w_up * yu * yu + w_dn * yd * yd
-    c_prev = float(0.0)
-    cy_prev = float(0.0)
-    cyy_prev = float(0.0)
-    x_prev = float(0.0)
-    y_prev = float(0.0)
-    w_prev = float(0.0)
-
-    for j in range(width):
-        p = row + j
-        y_next = float(0.0)
-        g_next = float(0.0)
-        o_next = float(0.0)
-        x_next = float(0.0)
-        c_next = float(0.0)
-        cy_next = float(0.0)
-        cyy_next = float(0.0)
-        w_next = float(0.0)
-        if j + 1 < width:
-            k = j + 1
-            y_next = frames[f + p + 1]
-            g_next = gain_in[p + 1]
-            o_next = offset_in[p + 1]
-            x_next = g_next * y_next + o_next
-            yu = frames[f + up + k]
-            yd = frames[f + dn + k]
-            c_next = x_next + w_up * (gain_in[up + k] * yu + offset_in[up + k]) + w_dn * (gain_in[dn + k] * yd + offset_in[dn + k])
-            if adaptive != 0:
-                cy_next = y_next + w_up * yu + w_dn * yd
-                cyy_next = y_next * y_next + w_up * yu * yu + w_dn * yd * yd
-            w_next = 1.0
-
-        total = float(0.0)
-        count = float(0.0)
-        eta = step
-        if cross == 0:
-            total = c_prev + c_cur + c_next
-            count = rows_in * (w_prev + 1.0 + w_next)
-            eta = adapted_step(step, adaptive, cy_prev + cy_cur + cy_next, cyy_prev + cyy_cur + cyy_next, count)
-        else:
-            total = x_prev + x_next + (c_cur - x_cur)
-            count = rows_in - 1.0 + w_prev + w_next
-            eta = adapted_step(step, adaptive, cy_cur + y_prev + y_next, cyy_cur + y_prev * y_prev + y_next * y_next, count + 1.0)
-
-        err = x_cur - total / count
-        gain_out[p] = g_cur - eta * err * y_cur
-        offset_out[p] = o_cur - eta * err
-        corrected[f + p] = x_cur
-
-        c_prev = c_cur
-        cy_prev = cy_cur
-        cyy_prev = cyy_cur
-        x_prev = x_cur
-        y_prev = y_cur
-        w_prev = 1.0
-        c_cur = c_next
-        cy_cur = cy_next
-        cyy_cur = cyy_next
-        x_cur = x_next
-        y_cur = y_next
-        g_cur = g_next
-        o_cur = o_next
+    """The step of ``update_lms_pixels`` with radius 1, one thread per image
+    (launch over B), for the CPU. ``scratch``: float32 (4*B*W,). Other
+    arguments as in ``update_lms_pixels``."""
+    image = wp.tid()
+    lms_image_cpp(frames, frame_offset, gain_in, offset_in, height, width, cross, step, adaptive, image, scratch,
+                  gain_out, offset_out, corrected)

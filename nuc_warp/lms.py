@@ -51,9 +51,11 @@ class LMSEstimator(Estimator):
         self.offset = wp.zeros(n, dtype=wp.float32, device=self.device)
         self._gain_next = wp.empty(n, dtype=wp.float32, device=self.device)
         self._offset_next = wp.empty(n, dtype=wp.float32, device=self.device)
-        # The row kernel walks rows serially: right for Warp's serial CPU
-        # backend, wrong for a GPU (too few threads, uncoalesced).
-        self.use_row_kernel = self.device.is_cpu and self.window == 3
+        # The per-image kernel runs vectorised C++ row loops: right for Warp's
+        # serial CPU backend, wrong for a GPU (B threads, uncoalesced).
+        self.use_image_kernel = self.device.is_cpu and self.window == 3
+        self._scratch = wp.empty(4 * batch * width if self.use_image_kernel else 1, dtype=wp.float32,
+                                 device=self.device)
 
     @property
     def parameters(self) -> dict:
@@ -63,10 +65,10 @@ class LMSEstimator(Estimator):
     def step(self, frames, frame_offset, corrected):
         cross = int(self.neighbourhood == "cross")
         outputs = [self._gain_next, self._offset_next, corrected]
-        if self.use_row_kernel:
-            wp.launch(lms_kernels.update_lms_rows, self.batch * self.height,
+        if self.use_image_kernel:
+            wp.launch(lms_kernels.update_lms_image, self.batch,
                       inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, cross,
-                              self.step_size, int(self.adaptive)],
+                              self.step_size, int(self.adaptive), self._scratch],
                       outputs=outputs, device=self.device)
         else:
             wp.launch(lms_kernels.update_lms_pixels, self.num_pixels,
