@@ -128,29 +128,29 @@ def update_lms_pixels(
 LMS_IMAGE_CPP = r"""
     const int W = width;
     for (int i = 0; i < height; ++i) {
-            const long row = ((long)image * height + i) * W;
-            const float* __restrict yc = frames.data + frame_offset + row;
-            const float* __restrict gc = gain_in.data + row;
-            const float* __restrict oc = offset_in.data + row;
-            const bool has_up = i > 0, has_dn = i < height - 1;
-            const float* __restrict yu = has_up ? yc - W : yc;
-            const float* __restrict gu = has_up ? gc - W : gc;
-            const float* __restrict ou = has_up ? oc - W : oc;
-            const float* __restrict yd = has_dn ? yc + W : yc;
-            const float* __restrict gd = has_dn ? gc + W : gc;
-            const float* __restrict od = has_dn ? oc + W : oc;
-            const float wu = has_up ? 1.0f : 0.0f, wd = has_dn ? 1.0f : 0.0f;
-            float* __restrict xs = scratch.data + (long)image * 4 * W;
-            float* __restrict cs = xs + W;
-            float* __restrict cy = cs + W;
-            float* __restrict cyy = cy + W;
-            float* __restrict go = gain_out.data + row;
-            float* __restrict oo = offset_out.data + row;
-            float* __restrict xo = corrected.data + frame_offset + row;
-            for (int j = 0; j < W; ++j) {
-                const float x = gc[j] * yc[j] + oc[j];
-                xs[j] = x;
-                cs[j] = x + wu * (gu[j] * yu[j] + ou[j]) + wd * (gd[j] * yd[j] + od[j]);
+        const long row = ((long)image * height + i) * W;
+        const float* __restrict yc = frames.data + frame_offset + row;
+        const float* __restrict gc = gain_in.data + row;
+        const float* __restrict oc = offset_in.data + row;
+        const bool has_up = i > 0, has_dn = i < height - 1;
+        const float* __restrict yu = has_up ? yc - W : yc;
+        const float* __restrict gu = has_up ? gc - W : gc;
+        const float* __restrict ou = has_up ? oc - W : oc;
+        const float* __restrict yd = has_dn ? yc + W : yc;
+        const float* __restrict gd = has_dn ? gc + W : gc;
+        const float* __restrict od = has_dn ? oc + W : oc;
+        const float wu = has_up ? 1.0f : 0.0f, wd = has_dn ? 1.0f : 0.0f;
+        float* __restrict xs = scratch.data + (long)image * 4 * W;
+        float* __restrict cs = xs + W;
+        float* __restrict cy = cs + W;
+        float* __restrict cyy = cy + W;
+        float* __restrict go = gain_out.data + row;
+        float* __restrict oo = offset_out.data + row;
+        float* __restrict xo = corrected.data + frame_offset + row;
+        for (int j = 0; j < W; ++j) {
+            const float x = gc[j] * yc[j] + oc[j];
+            xs[j] = x;
+            cs[j] = x + wu * (gu[j] * yu[j] + ou[j]) + wd * (gd[j] * yd[j] + od[j]);
         }
         if (adaptive) {
             for (int j = 0; j < W; ++j) {
