@@ -3,7 +3,8 @@
     python bench/run.py [--device DEV] [--case NAME ...] [--size B H W ...] [--quick] [--json OUT]
 
 Each case times one estimator step (one frame of a batch of B sequences of
-H x W) after warm-up, with the device synchronised outside the timed region
+H x W; the block-statistics case runs 16 frames per launch and reports the
+time per frame) after warm-up, with the device synchronised outside the timed region
 and the launches of one repetition back to back. Figures are reported as
 Mpixel*frames/s, effective bandwidth (the bytes the step must move, stated per
 case) and ratios to the NumPy implementation of the same update measured in
@@ -59,6 +60,7 @@ class Case:
 
     name = "case"
     bytes_per_pixel = 0  # bytes a step must move per pixel (reads + writes)
+    frames_per_call = 1  # frames one warp_step call processes
 
     def __init__(self, device, batch, height, width, rng):
         self.device = wp.get_device(device)
@@ -126,22 +128,26 @@ class RLSCase(Case):
 
 class BlockStatsCase(Case):
     """Statistical method, per-frame part: shifted Welford moments plus the
-    correction; reads y, g, o, shift, mean, m2; writes mean, m2, x (36 bytes/pixel)."""
+    correction, over runs of 16 frames per launch (the moments stay on chip
+    across the run). Per frame a step must read y and write x (8 bytes/pixel);
+    the state (shift, mean, m2, g, o: 20 bytes) moves once per run."""
 
     name = "block_stats"
-    bytes_per_pixel = 36
+    bytes_per_pixel = 8
+    frames_per_call = 16
 
     def __init__(self, device, batch, height, width, rng):
         super().__init__(device, batch, height, width, rng)
         y = rng.uniform(0.2, 0.8, self.shape).astype(np.float32)
         self.est = StatisticalEstimator(batch, height, width, self.device, block=1 << 30, t_min=0.2, t_max=0.8)
-        self.frames = to_device_frames(y, self.device)
+        chunk = rng.uniform(0.2, 0.8, (self.frames_per_call, *self.shape)).astype(np.float32)
+        self.frames = to_device_frames(chunk, self.device)
         self.corrected = wp.empty_like(self.frames)
         self.y = y
         self.np_state = [y.copy(), np.zeros_like(y), np.zeros_like(y), np.ones_like(y), np.zeros_like(y), 1.0]
 
     def warp_step(self):
-        self.est.step(self.frames, 0, self.corrected)
+        self.est.process(self.frames, self.corrected)
 
     def numpy_step(self):
         shift, mean, m2, g, o, count = self.np_state
@@ -165,12 +171,13 @@ def copy_bandwidth(dev, nbytes: int = 1 << 28) -> float:
 
 
 def graph_step_time(case, dev, steps: int = 20, repeats: int = 7) -> float:
-    """Per-step time of ``steps`` steps captured as one CUDA graph, s."""
+    """Per-frame time of ``steps`` calls captured as one CUDA graph, s."""
     case.warp_step()
     with wp.ScopedCapture(device=dev) as capture:
         for _ in range(steps):
             case.warp_step()
-    return best_time(lambda: wp.capture_launch(capture.graph), repeats, 1, lambda: wp.synchronize_device(dev)) / steps
+    t = best_time(lambda: wp.capture_launch(capture.graph), repeats, 1, lambda: wp.synchronize_device(dev))
+    return t / (steps * case.frames_per_call)
 
 
 def run(device: str, cases: list, sizes: list, quick: bool) -> dict:
@@ -188,7 +195,7 @@ def run(device: str, cases: list, sizes: list, quick: bool) -> dict:
         for batch, height, width in sizes:
             case = CASES[name](device, batch, height, width, rng)
             pixels = batch * height * width
-            t_warp = best_time(case.warp_step, repeats, inner, sync)
+            t_warp = best_time(case.warp_step, repeats, inner, sync) / case.frames_per_call
             t_numpy = best_time(case.numpy_step, repeats, max(1, inner // 4))
             row = {"case": name, "shape": [batch, height, width], "warp_ms": t_warp * 1e3,
                    "numpy_ms": t_numpy * 1e3, "speedup_vs_numpy": t_numpy / t_warp,

@@ -22,6 +22,7 @@ wp.set_module_options({"enable_backward": False})
 def accumulate_moments(
     frames: wp.array(dtype=wp.float32),
     frame_offset: int,
+    num_frames: int,
     count: float,
     gain: wp.array(dtype=wp.float32),
     offset: wp.array(dtype=wp.float32),
@@ -31,11 +32,15 @@ def accumulate_moments(
     m2: wp.array(dtype=wp.float32),
     corrected: wp.array(dtype=wp.float32),
 ):
-    """Add one frame to the block moments; launch over B*H*W.
+    """Add ``num_frames`` consecutive frames to the block moments; launch over
+    B*H*W. The state stays in registers across the frames, so a run of n
+    frames moves 8 bytes per pixel and frame plus the state once.
 
     Args:
-        frames: raw frames, float32 normalised, flat; this frame at frame_offset.
-        count: frames in the block including this one (n >= 1).
+        frames: raw frames, float32 normalised, flat; the run's first frame of
+            the batch (B*H*W values) at frame_offset, the others after it.
+        num_frames: frames in the run (>= 1; the block may end only at the last).
+        count: frames in the block including the run's first (n >= 1).
         gain, offset: the correction in force, float32 (B*H*W,).
         write_corrected: non-zero to also write x = g*y + o into ``corrected``.
         shift: the block's first sample per pixel, float32 (B*H*W,), set
@@ -45,17 +50,25 @@ def accumulate_moments(
         corrected: output frames, same layout as ``frames``.
     """
     p = wp.tid()
-    y = frames[frame_offset + p]
+    n_pix = gain.shape[0]
     if count == 1.0:
-        shift[p] = y
-    d = y - shift[p]
+        shift[p] = frames[frame_offset + p]
+    s = shift[p]
     m = mean[p]
-    delta = d - m
-    m = m + delta / count
+    q = m2[p]
+    g = gain[p]
+    o = offset[p]
+    for t in range(num_frames):
+        k = frame_offset + t * n_pix + p
+        y = frames[k]
+        d = y - s
+        delta = d - m
+        m = m + delta / (count + float(t))
+        q = q + delta * (d - m)
+        if write_corrected != 0:
+            corrected[k] = g * y + o
     mean[p] = m
-    m2[p] = m2[p] + delta * (d - m)
-    if write_corrected != 0:
-        corrected[frame_offset + p] = gain[p] * y + offset[p]
+    m2[p] = q
 
 
 @wp.kernel
@@ -118,3 +131,82 @@ def finish_block(
     invalid[p] = bad
     mean[p] = 0.0
     m2[p] = 0.0
+
+
+# The CPU path of accumulate_moments: one thread per image, C++ loops that
+# clang auto-vectorises (Warp 1.19 does not vectorise its own CPU loops, see
+# kernels/lms.py).
+ACCUMULATE_IMAGE_CPP = r"""
+    const long n = (long)height * width, base = (long)image * n, n_pix = gain.shape[0];
+    const float* __restrict g = gain.data + base;
+    const float* __restrict o = offset.data + base;
+    float* __restrict s = shift.data + base;
+    float* __restrict m = mean.data + base;
+    float* __restrict q = m2.data + base;
+    if (count == 1.0f) {
+        const float* __restrict y = frames.data + frame_offset + base;
+        for (long p = 0; p < n; ++p) s[p] = y[p];
+    }
+    // tiles of pixels, all frames of the run per tile: the state of a tile
+    // stays in L1 across the frames
+    const long TILE = 1024;
+    for (long p0 = 0; p0 < n; p0 += TILE) {
+        const long p1 = p0 + TILE < n ? p0 + TILE : n;
+        for (int t = 0; t < num_frames; ++t) {
+            const long off = frame_offset + (long)t * n_pix + base;
+            const float* __restrict y = frames.data + off;
+            float* __restrict x = corrected.data + off;
+            const float inv_count = 1.0f / (count + (float)t);
+            for (long p = p0; p < p1; ++p) {
+                const float d = y[p] - s[p];
+                const float delta = d - m[p];
+                const float mp = m[p] + delta * inv_count;
+                m[p] = mp;
+                q[p] += delta * (d - mp);
+            }
+            if (write_corrected)
+                for (long p = p0; p < p1; ++p) x[p] = g[p] * y[p] + o[p];
+        }
+    }
+"""
+
+
+@wp.func_native(ACCUMULATE_IMAGE_CPP)
+def accumulate_image_cpp(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    num_frames: int,
+    count: float,
+    gain: wp.array(dtype=wp.float32),
+    offset: wp.array(dtype=wp.float32),
+    write_corrected: int,
+    height: int,
+    width: int,
+    image: int,
+    shift: wp.array(dtype=wp.float32),
+    mean: wp.array(dtype=wp.float32),
+    m2: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+): ...
+
+
+@wp.kernel
+def accumulate_moments_image(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    num_frames: int,
+    count: float,
+    gain: wp.array(dtype=wp.float32),
+    offset: wp.array(dtype=wp.float32),
+    write_corrected: int,
+    height: int,
+    width: int,
+    shift: wp.array(dtype=wp.float32),
+    mean: wp.array(dtype=wp.float32),
+    m2: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+):
+    """``accumulate_moments`` for one image per thread; launch over B, on the CPU."""
+    image = wp.tid()
+    accumulate_image_cpp(frames, frame_offset, num_frames, count, gain, offset, write_corrected, height, width, image, shift,
+                         mean, m2, corrected)

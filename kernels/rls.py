@@ -92,3 +92,138 @@ def update_rls(
     p11[p] = n11
     p12[p] = n12
     p22[p] = n22
+
+
+# The CPU path: one thread per image runs the three per-frame passes
+# (correction, row filter, column filter + update) as C++ loops that clang
+# auto-vectorises; Warp 1.19 does not vectorise its own CPU loops (see
+# kernels/lms.py). Filters are accumulated tap by tap over whole rows (axpy
+# loops); edge columns and rows renormalise the weights like filter_along.
+RLS_IMAGE_CPP = r"""
+    const int W = width, H = height, R = radius;
+    const long base = (long)image * H * W;
+    const float* __restrict w = weights.data;
+    float* __restrict acc = scratch.data + (long)image * W;
+    float wsum = 0.0f;
+    for (int t = 0; t <= 2 * R; ++t) wsum += w[t];
+    const float inv_wsum = 1.0f / wsum;
+    const float inv_lambda = 1.0f / forgetting;
+    // pass 1: x = g*y + o, then its row filter into rows
+    for (int i = 0; i < H; ++i) {
+        const long row = base + (long)i * W;
+        const float* __restrict y = frames.data + frame_offset + row;
+        const float* __restrict g = gain.data + row;
+        const float* __restrict o = offset.data + row;
+        float* __restrict x = corrected.data + frame_offset + row;
+        float* __restrict h = rows.data + row;
+        for (int j = 0; j < W; ++j) x[j] = g[j] * y[j] + o[j];
+        for (int j = 0; j < W; ++j) acc[j] = 0.0f;
+        for (int t = -R; t <= R; ++t) {
+            const float wt = w[t + R];
+            const int lo = t < 0 ? -t : 0, hi = t > 0 ? W - t : W;
+            for (int j = lo; j < hi; ++j) acc[j] += wt * x[j + t];
+        }
+        for (int j = 0; j < W; ++j) {
+            float norm = wsum;
+            if (j < R || j >= W - R) {
+                norm = 0.0f;
+                for (int t = -R; t <= R; ++t) if (j + t >= 0 && j + t < W) norm += w[t + R];
+                h[j] = acc[j] / norm;
+            } else {
+                h[j] = acc[j] * inv_wsum;
+            }
+        }
+    }
+    // pass 2: column filter of rows -> d, and the RLS update
+    for (int i = 0; i < H; ++i) {
+        const long row = base + (long)i * W;
+        for (int j = 0; j < W; ++j) acc[j] = 0.0f;
+        float norm = 0.0f;
+        for (int t = -R; t <= R; ++t) {
+            if (i + t < 0 || i + t >= H) continue;
+            const float wt = w[t + R];
+            norm += wt;
+            const float* __restrict h = rows.data + row + (long)t * W;
+            for (int j = 0; j < W; ++j) acc[j] += wt * h[j];
+        }
+        const float inv_norm = 1.0f / norm;
+        const float* __restrict y = frames.data + frame_offset + row;
+        float* __restrict g = gain.data + row;
+        float* __restrict o = offset.data + row;
+        float* __restrict a11 = p11.data + row;
+        float* __restrict a12 = p12.data + row;
+        float* __restrict a22 = p22.data + row;
+        for (int j = 0; j < W; ++j) {
+            const float d = acc[j] * inv_norm;
+            const float yj = y[j], q1 = a11[j] * yj + a12[j], q2 = a12[j] * yj + a22[j];
+            float den = forgetting + yj * q1 + q2;
+            den = den > 1.0e-12f ? den : 1.0e-12f;
+            const float e = d - (g[j] * yj + o[j]);
+            const float inv_den = 1.0f / den;
+            g[j] += q1 * inv_den * e;
+            o[j] += q2 * inv_den * e;
+            float n11 = (a11[j] - q1 * q1 * inv_den) * inv_lambda;
+            float n22 = (a22[j] - q2 * q2 * inv_den) * inv_lambda;
+            n11 = n11 < p_min ? p_min : (n11 > p_max ? p_max : n11);
+            n22 = n22 < p_min ? p_min : (n22 > p_max ? p_max : n22);
+            const float bound = sqrtf(n11 * n22) * 0.999999f;
+            float n12 = (a12[j] - q1 * q2 * inv_den) * inv_lambda;
+            n12 = n12 < -bound ? -bound : (n12 > bound ? bound : n12);
+            a11[j] = n11;
+            a12[j] = n12;
+            a22[j] = n22;
+        }
+    }
+"""
+
+
+@wp.func_native(RLS_IMAGE_CPP)
+def rls_image_cpp(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    height: int,
+    width: int,
+    weights: wp.array(dtype=wp.float32),
+    radius: int,
+    forgetting: float,
+    p_min: float,
+    p_max: float,
+    image: int,
+    scratch: wp.array(dtype=wp.float32),
+    rows: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+    gain: wp.array(dtype=wp.float32),
+    offset: wp.array(dtype=wp.float32),
+    p11: wp.array(dtype=wp.float32),
+    p12: wp.array(dtype=wp.float32),
+    p22: wp.array(dtype=wp.float32),
+): ...
+
+
+@wp.kernel
+def update_rls_image(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    height: int,
+    width: int,
+    weights: wp.array(dtype=wp.float32),
+    radius: int,
+    forgetting: float,
+    p_min: float,
+    p_max: float,
+    scratch: wp.array(dtype=wp.float32),
+    rows: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+    gain: wp.array(dtype=wp.float32),
+    offset: wp.array(dtype=wp.float32),
+    p11: wp.array(dtype=wp.float32),
+    p12: wp.array(dtype=wp.float32),
+    p22: wp.array(dtype=wp.float32),
+):
+    """The whole RLS step (correction, separable filter, update) for one image
+    per thread; launch over B, on the CPU. ``scratch`` float32 (B*W,), ``rows``
+    float32 (B*H*W,); other arguments as in ``update_rls``; ``corrected``
+    receives x = g*y + o before the update."""
+    image = wp.tid()
+    rls_image_cpp(frames, frame_offset, height, width, weights, radius, forgetting, p_min, p_max, image, scratch,
+                  rows, corrected, gain, offset, p11, p12, p22)

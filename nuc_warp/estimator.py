@@ -69,13 +69,7 @@ class Estimator:
         Returns:
             corrected frames, float32 (n*B*H*W,), normalised units.
         """
-        if frames.device != self.device:
-            raise InputError(f"frames are on {frames.device}, the estimator on {self.device}")
-        if frames.dtype != wp.float32 or frames.ndim != 1 or frames.shape[0] % self.num_pixels:
-            raise InputError(
-                f"expected flat float32 frames of a multiple of {self.num_pixels} values, "
-                f"got {frames.dtype.__name__} shape {frames.shape}"
-            )
+        self._check_frames(frames)
         if corrected is None:
             corrected = wp.empty_like(frames)
         for t in range(frames.shape[0] // self.num_pixels):
@@ -97,6 +91,15 @@ class Estimator:
     def invalid_mask(self):
         """(B, H, W) uint8 of pixels without a valid estimate, or None."""
         return None
+
+    def _check_frames(self, frames: wp.array) -> None:
+        if frames.device != self.device:
+            raise InputError(f"frames are on {frames.device}, the estimator on {self.device}")
+        if frames.dtype != wp.float32 or frames.ndim != 1 or frames.shape[0] % self.num_pixels:
+            raise InputError(
+                f"expected flat float32 frames of a multiple of {self.num_pixels} values, "
+                f"got {frames.dtype.__name__} shape {frames.shape}"
+            )
 
     def detector_parameters(self) -> tuple:
         """(a, b): detector gain and offset implied by the correction, as

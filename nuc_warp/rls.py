@@ -72,6 +72,9 @@ class RLSEstimator(Estimator):
         self.p12 = wp.zeros(n, dtype=wp.float32, device=dev)
         self.p22 = wp.full(n, self.delta, dtype=wp.float32, device=dev)
         self._rows = wp.empty(n, dtype=wp.float32, device=dev)
+        # CPU: one thread per image running vectorised C++ loops (kernels/rls.py)
+        self.use_image_kernel = self.device.is_cpu
+        self._scratch = wp.empty(batch * width if self.use_image_kernel else 1, dtype=wp.float32, device=dev)
 
     @property
     def parameters(self) -> dict:
@@ -80,6 +83,12 @@ class RLSEstimator(Estimator):
 
     def step(self, frames, frame_offset, corrected):
         n, dev, r = self.num_pixels, self.device, self.window // 2
+        if self.use_image_kernel:
+            wp.launch(rls_kernels.update_rls_image, self.batch,
+                      inputs=[frames, frame_offset, self.height, self.width, self.taps, r, self.forgetting,
+                              self.p_min, self.p_max, self._scratch, self._rows],
+                      outputs=[corrected, self.gain, self.offset, self.p11, self.p12, self.p22], device=dev)
+            return
         wp.launch(parameter_kernels.apply_correction, n, inputs=[frames, frame_offset, self.gain, self.offset],
                   outputs=[corrected], device=dev)
         wp.launch(filter_kernels.filter_rows, n, inputs=[corrected, frame_offset, self.height, self.width,

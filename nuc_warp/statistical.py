@@ -81,6 +81,8 @@ class StatisticalEstimator(Estimator):
         self.invalid = wp.zeros(n, dtype=wp.int32, device=dev)
         self.invalid_counts = []
         self.in_block = 0
+        # CPU: one thread per image running a vectorised C++ loop
+        self.use_image_kernel = self.device.is_cpu
 
     @property
     def parameters(self) -> dict:
@@ -93,13 +95,28 @@ class StatisticalEstimator(Estimator):
         return 0 if self.causal else self.block
 
     def step(self, frames, frame_offset, corrected):
-        self._accumulate(frames, frame_offset, corrected, write=True)
+        self._accumulate(frames, frame_offset, 1, corrected, write=True)
+
+    def process(self, frames, corrected=None):
+        """Causal correction of a chunk: one launch per run of frames up to
+        the next block end (the moments stay in registers over the run)."""
+        corrected = wp.empty_like(frames) if corrected is None else corrected
+        self._runs(frames, corrected, write=True)
+        return corrected
 
     def accumulate(self, frames: wp.array) -> None:
         """Non-causal first pass: add a chunk to the block moments only."""
-        for t in range(frames.shape[0] // self.num_pixels):
-            self._accumulate(frames, t * self.num_pixels, frames, write=False)
-            self.frames_seen += 1
+        self._runs(frames, frames, write=False)
+
+    def _runs(self, frames, corrected, write):
+        self._check_frames(frames)
+        total = frames.shape[0] // self.num_pixels
+        t = 0
+        while t < total:
+            run = min(total - t, self.block - self.in_block)
+            self._accumulate(frames, t * self.num_pixels, run, corrected, write)
+            self.frames_seen += run
+            t += run
 
     def correct(self, frames: wp.array, corrected: wp.array | None = None) -> wp.array:
         """Non-causal second pass: correct a chunk with the current estimate."""
@@ -118,11 +135,16 @@ class StatisticalEstimator(Estimator):
             self._finish_block()
         self.in_block = 0
 
-    def _accumulate(self, frames, frame_offset, corrected, write):
-        self.in_block += 1
-        wp.launch(block_kernels.accumulate_moments, self.num_pixels,
-                  inputs=[frames, frame_offset, float(self.in_block), self.gain, self.offset, int(write)],
-                  outputs=[self.shift, self.mean, self.m2, corrected], device=self.device)
+    def _accumulate(self, frames, frame_offset, num_frames, corrected, write):
+        inputs = [frames, frame_offset, num_frames, float(self.in_block + 1), self.gain, self.offset, int(write)]
+        self.in_block += num_frames
+        outputs = [self.shift, self.mean, self.m2, corrected]
+        if self.use_image_kernel:
+            wp.launch(block_kernels.accumulate_moments_image, self.batch,
+                      inputs=inputs + [self.height, self.width], outputs=outputs, device=self.device)
+        else:
+            wp.launch(block_kernels.accumulate_moments, self.num_pixels, inputs=inputs, outputs=outputs,
+                      device=self.device)
         if self.in_block == self.block:
             self._finish_block()
 

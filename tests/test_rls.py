@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import warp as wp
 
 from nuc_warp import RLSEstimator
 from nuc_warp.estimator import to_device_frames
@@ -16,10 +17,14 @@ def state_of(est, shape):
 
 
 @pytest.mark.parametrize("window,kind", [(5, "box"), (9, "gaussian")])
-def test_rls_matches_numpy_over_many_frames(device, rng, window, kind):
+@pytest.mark.parametrize("kernel", ["image", "pixels"])
+def test_rls_matches_numpy_over_many_frames(device, rng, window, kind, kernel):
+    if kernel == "image" and not wp.get_device(device).is_cpu:
+        pytest.skip("the per-image kernel is the CPU path")
     n, b, h, w = 40, 2, 13, 19
     frames = rng.uniform(0.1, 0.9, (n, b, h, w)).astype(np.float32)
     est = RLSEstimator(b, h, w, device, forgetting=0.98, delta=2.0, window=window, filter=kind)
+    est.use_image_kernel = kernel == "image"
     corrected = est.process(to_device_frames(frames, device)).numpy().reshape(n, b, h, w)
     taps = filter_taps(window, kind)
     ones, zeros = np.ones((b, h, w), np.float32), np.zeros((b, h, w), np.float32)

@@ -11,9 +11,12 @@ from nuc_warp.reference import block_estimate
 from nuc_warp.simulate import simulate_sequence
 
 
-def test_float32_moments_match_float64_over_4000_frames(device, rng):
+@pytest.mark.parametrize("kernel", ["pixels", "image"])
+def test_float32_moments_match_float64_over_4000_frames(device, rng, kernel):
     """16-bit counts with a large mean and a small spread: the hard case for
     float32 sums of y and y^2."""
+    if kernel == "image" and not wp.get_device(device).is_cpu:
+        pytest.skip("the per-image kernel is the CPU path")
     n_frames, n = 4000, 257
     counts = np.clip(np.rint(rng.normal(40000.0, 30.0, (n_frames, n))), 0, 65535).astype(np.uint16)
     y = counts.astype(np.float32) / np.float32(65535)
@@ -22,9 +25,14 @@ def test_float32_moments_match_float64_over_4000_frames(device, rng):
     mean = wp.zeros(n, dtype=wp.float32, device=device)
     m2 = wp.zeros(n, dtype=wp.float32, device=device)
     ones = wp.ones(n, dtype=wp.float32, device=device)
-    for t in range(n_frames):
-        wp.launch(block_stats.accumulate_moments, n, inputs=[frames, t * n, float(t + 1), ones, ones, 0],
-                  outputs=[shift, mean, m2, frames], device=device)
+    for t in range(0, n_frames, 500):  # runs of 500 frames per launch
+        inputs = [frames, t * n, 500, float(t + 1), ones, ones, 0]
+        if kernel == "image":  # one image of 1 x n
+            wp.launch(block_stats.accumulate_moments_image, 1, inputs=inputs + [1, n],
+                      outputs=[shift, mean, m2, frames], device=device)
+        else:
+            wp.launch(block_stats.accumulate_moments, n, inputs=inputs, outputs=[shift, mean, m2, frames],
+                      device=device)
     y64 = counts.astype(np.float64) / 65535
     var32 = m2.numpy().astype(np.float64) / (n_frames - 1)
     mean32 = shift.numpy().astype(np.float64) + mean.numpy()
@@ -38,6 +46,20 @@ def test_float32_moments_match_float64_over_4000_frames(device, rng):
         s2 += row * row
     naive = (s2 - s1 * s1 / np.float32(n_frames)) / np.float32(n_frames - 1)
     assert np.abs(naive - y64.var(axis=0, ddof=1)).max() > 10 * np.abs(var32 - y64.var(axis=0, ddof=1)).max()
+
+
+def test_both_kernels_give_the_same_block_estimate(rng):
+    frames = rng.uniform(0.2, 0.7, (50, 2, 9, 11)).astype(np.float32)
+    maps = []
+    for image_kernel, chunk in ((True, 50), (False, 50), (True, 7), (False, 1)):
+        est = StatisticalEstimator(2, 9, 11, "cpu", block=20, t_min=0.2, t_max=0.7)
+        est.use_image_kernel = image_kernel
+        corrected = np.concatenate([est.process(to_device_frames(frames[s:s + chunk], "cpu")).numpy()
+                                    for s in range(0, 50, chunk)])
+        maps.append((corrected, *est.parameter_maps()))
+    for other in maps[1:]:  # 1/count multiplied instead of divided: 1-ulp differences
+        for a, b in zip(maps[0], other):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
 def test_recovers_true_gain_and_offset_on_uniform_irradiance(device):
