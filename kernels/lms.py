@@ -15,10 +15,11 @@ mean is taken over the window pixels inside the image. With the adaptive step
 ``eta = step / (1 + var)``, ``var`` is the variance of the raw frame over the
 window plus the centre.
 
-Two kernels compute the same step (tests hold both to NumPy):
+Three kernels compute the same step (tests hold each to NumPy):
 
-* ``update_lms_pixels``: one thread per pixel, any radius; coalesced flat
-  indexing on CUDA.
+* ``update_lms_pixels``: one thread per pixel, any radius.
+* ``update_lms_3x3``: one thread per pixel, radius 1 unrolled, coalesced flat
+  indexing: the CUDA path.
 * ``update_lms_image``: one thread per image running vectorisable C++ row
   loops (a ``wp.func_native`` snippet), radius 1, for Warp's CPU backend,
   which runs a launch as one serial loop. Column sums of 3 rows are formed
@@ -116,6 +117,74 @@ def update_lms_pixels(
     gain_out[p] = g - eta * err * y
     offset_out[p] = o - eta * err
     corrected[frame_offset + p] = x
+
+
+@wp.func
+def window_weight(di: int, dj: int, cross: int) -> float:
+    if in_window(di, dj, cross):
+        return 1.0
+    return 0.0
+
+
+@wp.kernel
+def update_lms_3x3(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    gain_in: wp.array(dtype=wp.float32),
+    offset_in: wp.array(dtype=wp.float32),
+    height: int,
+    width: int,
+    cross: int,
+    step: float,
+    adaptive: int,
+    gain_out: wp.array(dtype=wp.float32),
+    offset_out: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+):
+    """``update_lms_pixels`` with radius 1, one thread per pixel, the 3x3
+    loops unrolled and the borders handled by clamped indices with zero
+    weights (no divergent loop bounds): the CUDA path. Arguments as in
+    ``update_lms_pixels``."""
+    p = wp.tid()
+    hw = height * width
+    q = p % hw
+    base = p - q
+    i = q / width
+    j = q - i * width
+    f = frame_offset
+
+    y = frames[f + p]
+    g = gain_in[p]
+    o = offset_in[p]
+    x = g * y + o
+    total = float(0.0)
+    count = float(0.0)
+    sum_y = float(0.0)
+    sum_yy = float(0.0)
+    for di in range(-1, 2):
+        ii = wp.clamp(i + di, 0, height - 1)
+        w_row = float(ii == i + di)
+        for dj in range(-1, 2):
+            jj = wp.clamp(j + dj, 0, width - 1)
+            w = w_row * float(jj == j + dj) * window_weight(di, dj, cross)
+            n = base + ii * width + jj
+            yn = frames[f + n]
+            total += w * (gain_in[n] * yn + offset_in[n])
+            count += w
+            sum_y += w * yn
+            sum_yy += w * yn * yn
+    eta = step
+    if adaptive != 0:
+        n_var = count
+        if cross != 0:  # the centre joins the cross for the variance
+            n_var = count + 1.0
+            sum_y += y
+            sum_yy += y * y
+        eta = adapted_step(step, adaptive, sum_y, sum_yy, n_var)
+    err = x - total / count
+    gain_out[p] = g - eta * err * y
+    offset_out[p] = o - eta * err
+    corrected[f + p] = x
 
 
 # One image per call: the row loops below are plain C++ that clang

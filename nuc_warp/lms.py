@@ -56,6 +56,7 @@ class LMSEstimator(Estimator):
         self.use_image_kernel = self.device.is_cpu and self.window == 3
         self._scratch = wp.empty(4 * batch * width if self.use_image_kernel else 1, dtype=wp.float32,
                                  device=self.device)
+        self.use_3x3_kernel = True  # elsewhere, a 3x3 window runs the unrolled per-pixel kernel
 
     @property
     def parameters(self) -> dict:
@@ -69,6 +70,11 @@ class LMSEstimator(Estimator):
             wp.launch(lms_kernels.update_lms_image, self.batch,
                       inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, cross,
                               self.step_size, int(self.adaptive), self._scratch],
+                      outputs=outputs, device=self.device)
+        elif self.window == 3 and self.use_3x3_kernel:
+            wp.launch(lms_kernels.update_lms_3x3, self.num_pixels,
+                      inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, cross,
+                              self.step_size, int(self.adaptive)],
                       outputs=outputs, device=self.device)
         else:
             wp.launch(lms_kernels.update_lms_pixels, self.num_pixels,

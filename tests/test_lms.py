@@ -33,15 +33,17 @@ def assert_rel(actual, expected, rtol=RTOL):
 @pytest.mark.parametrize("window,neighbourhood,adaptive", [(3, "box", False), (3, "cross", False),
                                                            (3, "box", True), (3, "cross", True),
                                                            (5, "box", False), (5, "cross", True)])
-@pytest.mark.parametrize("kernel", ["image", "pixels"])
+@pytest.mark.parametrize("kernel", ["image", "3x3", "pixels"])
 def test_lms_kernel_matches_numpy(device, rng, kernel, window, neighbourhood, adaptive):
-    if kernel == "image" and (window != 3 or not wp.get_device(device).is_cpu):
-        pytest.skip("the per-image kernel serves 3x3 windows on CPU")
+    if kernel == "image" and not wp.get_device(device).is_cpu:
+        pytest.skip("the per-image kernel is the CPU path")
+    if kernel != "pixels" and window != 3:
+        pytest.skip("3x3 kernels")
     n, b, h, w = 6, 3, 11, 17  # odd sizes: every edge and corner case
     frames = rng.uniform(0.1, 0.9, (n, b, h, w)).astype(np.float32)
     est = LMSEstimator(b, h, w, device, step=0.2, window=window, neighbourhood=neighbourhood, adaptive=adaptive)
-    if kernel == "pixels":
-        est.use_image_kernel = False
+    est.use_image_kernel = kernel == "image"
+    est.use_3x3_kernel = kernel == "3x3"
     corrected = est.process(to_device_frames(frames, device)).numpy().reshape(n, b, h, w)
     g_ref, o_ref, x_ref = run_reference(frames, 0.2, window // 2, neighbourhood == "cross", adaptive)
     assert_rel(corrected, x_ref)
