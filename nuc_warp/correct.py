@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,11 +20,10 @@ import warp as wp
 
 from . import __version__
 from .errors import InputError
-from .estimator import to_device_frames
 from .exr import FrameWriter, check_compression, write_exr
 from .io import FrameReader
 from .lms import LMSEstimator
-from .metrics import roughness
+from .pipeline import run_chunks
 from .rls import RLSEstimator
 from .statistical import StatisticalEstimator
 
@@ -109,7 +109,8 @@ def output_folders(readers: list, outdir: str) -> list:
 def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device=None,
                       method_params: dict | None = None, chunk_frames: int = 32, pixel_type: str = "half",
                       compression: str = "zip", allow_lossy: bool = False, units: str = "counts",
-                      overwrite: bool = False, progress: bool = False) -> CorrectionSummary:
+                      overwrite: bool = False, progress: bool = False, writer_threads: int | None = None,
+                      use_graphs: bool = True) -> CorrectionSummary:
     """Correct sequences and write one EXR per frame plus a parameter map.
 
     Args:
@@ -124,6 +125,9 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         units: ``counts`` (corrected * full scale) or ``normalized``.
         overwrite: replace existing outputs.
         progress: show a tqdm progress bar with frames/s.
+        writer_threads: EXR encoder threads (default: the CPU count, >= 2).
+        use_graphs: on CUDA, replay each full chunk from a CUDA graph where
+            the method allows it (LMS with an even chunk, RLS).
 
     Writes, per sequence: ``frame_NNNNNN.exr`` (one channel Y) and
     ``parameters.exr`` (channels gain, offset: the detector a and b in force
@@ -168,14 +172,18 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     estimators = {shape: make_estimator(method, len(members), shape[1], shape[2], device, **method_params)
                   for shape, members in groups.items()}
 
+    if writer_threads is not None and writer_threads < 1:
+        raise InputError(f"writer threads must be >= 1, got {writer_threads}")
     summary = CorrectionSummary(method, str(device))
     bar = _progress(sum(r.num_frames for r in readers), progress)
+    pool = ThreadPoolExecutor(writer_threads or max(2, os.cpu_count() or 1), thread_name_prefix="nuc-warp-writer")
     start = time.perf_counter()
     try:
         for shape, members in groups.items():
             _correct_group([readers[k] for k in members], [writers[k] for k in members], estimators[shape],
-                           chunk_frames, units, summary, bar)
+                           chunk_frames, units, summary, bar, pool, use_graphs)
     finally:
+        pool.shutdown(wait=True, cancel_futures=True)
         if bar is not None:
             bar.close()
     summary.seconds = time.perf_counter() - start
@@ -185,44 +193,28 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     return summary
 
 
-def _correct_group(readers, writers, estimator, chunk_frames, units, summary, bar):
-    num_frames, height, width = readers[0].shape
-    batch, device = len(readers), estimator.device
+def _correct_group(readers, writers, estimator, chunk_frames, units, summary, bar, pool, use_graphs):
+    num_frames = readers[0].num_frames
+    batch = len(readers)
     infos = [SequenceSummary(r.name, w.folder, r.num_frames) for r, w in zip(readers, writers)]
     rough_raw = np.zeros(batch)
     rough_corr = np.zeros(batch)
-    host = np.empty((chunk_frames, batch, height, width), dtype=np.float32)
+    scales = [np.float32(r.full_scale if units == "counts" else 1.0) for r in readers]
 
-    def load(start, stop):
-        for b, r in enumerate(readers):
-            host[: stop - start, b] = r.read(start, stop)
-        return to_device_frames(host[: stop - start], device)
+    def write(w, index, frame, scale):
+        w.write(index, frame * scale)
+        if bar is not None:
+            bar.update(1)
 
-    span = estimator.lookahead or num_frames
-    for first in range(0, num_frames, span):
-        last = min(first + span, num_frames)
-        if estimator.lookahead:
-            # non-causal: the block's moments first, then its frames corrected
-            # with its own estimate (the input is read twice)
-            for start in range(first, last, chunk_frames):
-                estimator.accumulate(load(start, min(start + chunk_frames, last)))
-            if last - first < estimator.lookahead:
-                estimator.finish()
-        for start in range(first, last, chunk_frames):
-            stop = min(start + chunk_frames, last)
-            n = stop - start
-            frames = load(start, stop)
-            corrected = estimator.correct(frames) if estimator.lookahead else estimator.process(frames)
-            rough_raw += roughness(frames, height, width).reshape(n, batch).sum(axis=0)
-            rough_corr += roughness(corrected, height, width).reshape(n, batch).sum(axis=0)
-            out = corrected.numpy().reshape(n, batch, height, width)
-            for b, (r, w) in enumerate(zip(readers, writers)):
-                scale = r.full_scale if units == "counts" else 1.0
-                for t in range(n):
-                    w.write(start + t, out[t, b] * scale)
-                infos[b].frames_written = w.written
-            if bar is not None:
-                bar.update(n * batch)
+    def on_chunk(start, corrected, raw, corr):
+        rough_raw[:] += raw.sum(axis=0)
+        rough_corr[:] += corr.sum(axis=0)
+        return [pool.submit(write, w, start + t, corrected[t, b], scales[b])
+                for t in range(corrected.shape[0]) for b, w in enumerate(writers)]
+
+    run_chunks(readers, estimator, chunk_frames, on_chunk, use_graphs=use_graphs)
+    for info, w in zip(infos, writers):
+        info.frames_written = w.written
     estimator.finish()
     gain, offset = estimator.parameter_maps()
     invalid = estimator.invalid_mask()

@@ -85,6 +85,11 @@ class Estimator:
         with ``correct`` (0: ``process`` corrects causally, frame by frame)."""
         return 0
 
+    def graph_safe(self, num_frames: int) -> bool:
+        """Whether ``process`` of ``num_frames`` frames may be captured once as
+        a CUDA graph and replayed on later chunks (no host logic per frame)."""
+        return False
+
     def finish(self) -> None:
         """End of the sequence (the statistical method uses a partial block)."""
 

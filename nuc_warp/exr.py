@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 
 import numpy as np
 
@@ -139,6 +140,7 @@ class FrameWriter:
         self.attributes = dict(attributes or {})
         self.overwrite = overwrite
         self.written = 0
+        self._lock = threading.Lock()
 
     def path(self, index: int) -> str:
         return os.path.join(self.folder, frame_name(index, self.digits))
@@ -166,5 +168,6 @@ class FrameWriter:
         path = self.path(index)
         write_exr(path, frame, pixel_type=self.pixel_type, compression=self.compression,
                   attributes={**self.attributes, "nucwarp:frame": int(index)})
-        self.written += 1
+        with self._lock:  # writes come from a thread pool
+            self.written += 1
         return path

@@ -63,6 +63,10 @@ class LMSEstimator(Estimator):
         return {"step": self.step_size, "window": self.window, "neighbourhood": self.neighbourhood,
                 "adaptive": self.adaptive}
 
+    def graph_safe(self, num_frames):
+        # an even number of ping-pong swaps leaves the state where it started
+        return not self.observers and not self.sample_every and num_frames % 2 == 0
+
     def step(self, frames, frame_offset, corrected):
         cross = int(self.neighbourhood == "cross")
         outputs = [self._gain_next, self._offset_next, corrected]

@@ -8,7 +8,7 @@ import warp as wp
 from .kernels import roughness as roughness_kernels
 
 
-def roughness(frames: wp.array, height: int, width: int, sums: wp.array | None = None) -> np.ndarray:
+def roughness(frames: wp.array, height: int, width: int) -> np.ndarray:
     """Roughness of every image in a flat float32 device array of stacked
     H x W images (Warp reduction; float64 partial sums).
 
@@ -16,12 +16,21 @@ def roughness(frames: wp.array, height: int, width: int, sums: wp.array | None =
         float64 (images,): (||h*f||_1 + ||h^T*f||_1) / ||f||_1, h = [1, -1],
         valid differences only; 0 for an all-zero image.
     """
-    rows = frames.shape[0] // width
-    if sums is None or sums.shape[0] < 3 * rows:
-        sums = wp.empty(3 * rows, dtype=wp.float64, device=frames.device)
-    wp.launch(roughness_kernels.sum_roughness_rows, rows, inputs=[frames, height, width], outputs=[sums],
-              device=frames.device)
-    s = sums.numpy()[: 3 * rows].reshape(-1, height, 3).sum(axis=1)
+    sums = wp.empty(3 * (frames.shape[0] // width), dtype=wp.float64, device=frames.device)
+    launch_roughness(frames, height, width, sums)
+    return roughness_from_sums(sums.numpy(), height)
+
+
+def launch_roughness(frames: wp.array, height: int, width: int, sums: wp.array) -> None:
+    """Launch the per-row partial sums of ``roughness`` into ``sums`` (float64,
+    at least 3 * rows) without waiting; read them with ``roughness_from_sums``."""
+    wp.launch(roughness_kernels.sum_roughness_rows, frames.shape[0] // width, inputs=[frames, height, width],
+              outputs=[sums], device=frames.device)
+
+
+def roughness_from_sums(sums: np.ndarray, height: int) -> np.ndarray:
+    """Roughness per image from the row sums (3 * rows,) of ``launch_roughness``."""
+    s = np.asarray(sums).reshape(-1, height, 3).sum(axis=1)
     return np.divide(s[:, 0] + s[:, 1], s[:, 2], out=np.zeros(len(s)), where=s[:, 2] > 0)
 
 

@@ -81,6 +81,9 @@ class RLSEstimator(Estimator):
         return {"forgetting": self.forgetting, "delta": self.delta, "window": self.window, "filter": self.filter,
                 "sigma": self.sigma}
 
+    def graph_safe(self, num_frames):
+        return not self.observers and not self.sample_every  # the state is updated in place
+
     def step(self, frames, frame_offset, corrected):
         n, dev, r = self.num_pixels, self.device, self.window // 2
         if self.use_image_kernel:

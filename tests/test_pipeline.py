@@ -1,0 +1,108 @@
+"""The streaming pipeline: same output as the simple loop, CUDA graphs, errors."""
+
+import os
+
+import numpy as np
+import pytest
+import warp as wp
+
+from nuc_warp import LMSEstimator, RLSEstimator
+from nuc_warp.correct import correct_sequences
+from nuc_warp.estimator import to_device_frames
+from nuc_warp.exr import read_exr
+from nuc_warp.io import ArrayReader
+from nuc_warp.pipeline import Job, plan_jobs
+from nuc_warp.simulate import simulate_sequence
+
+T, H, W = 37, 20, 24  # 37 frames: chunks of 8 leave a partial one
+
+
+def sequences(n=2):
+    return [simulate_sequence(T, H, W, seed=s) for s in range(n)]
+
+
+def read_frames(folder):
+    return np.stack([read_exr(os.path.join(folder, f"frame_{k:06d}.exr"))[0][:, :, 0] for k in range(T)])
+
+
+@pytest.mark.parametrize("method,cls,params", [("lms", LMSEstimator, {"step": 0.1}),
+                                               ("rls", RLSEstimator, {"forgetting": 0.99})])
+def test_pipeline_equals_the_simple_loop(tmp_path, device, method, cls, params):
+    sims = sequences()
+    readers = [ArrayReader(s.frames, name=f"s{k}", bits=14) for k, s in enumerate(sims)]
+    correct_sequences(readers, str(tmp_path / "o"), method=method, device=device, method_params=params,
+                      chunk_frames=8, pixel_type="float", units="normalized", writer_threads=3)
+    est = cls(2, H, W, device, **params)
+    frames = np.stack([r.read(0, T) for r in readers], axis=1)  # the readers' own normalisation
+    loop = est.process(to_device_frames(frames, device)).numpy().reshape(T, 2, H, W)
+    for k in range(2):
+        got = read_frames(tmp_path / "o" / f"s{k}")
+        if wp.get_device(device).is_cpu:
+            np.testing.assert_array_equal(got, loop[:, k])  # bit for bit
+        else:
+            np.testing.assert_allclose(got, loop[:, k], rtol=1e-6, atol=1e-7)
+
+
+def test_graph_replayed_chunks_equal_per_frame_launches(tmp_path, device):
+    if not wp.get_device(device).is_cuda:
+        pytest.skip("CUDA graphs")
+    sims = sequences(1)
+    outs = []
+    for use_graphs in (True, False):
+        folder = tmp_path / str(use_graphs)
+        correct_sequences([ArrayReader(sims[0].frames, name="s", bits=14)], str(folder), device=device,
+                          chunk_frames=8, pixel_type="float", units="normalized", use_graphs=use_graphs)
+        outs.append(read_frames(folder))
+    np.testing.assert_allclose(outs[0], outs[1], rtol=1e-6, atol=1e-7)
+
+
+def test_plan_reads_noncausal_blocks_twice():
+    assert plan_jobs(10, 4, 0) == [Job("correct", 0, 4), Job("correct", 4, 8), Job("correct", 8, 10)]
+    assert plan_jobs(7, 4, 5) == [Job("accumulate", 0, 4), Job("accumulate", 4, 5), Job("correct", 0, 4),
+                                  Job("correct", 4, 5), Job("accumulate", 5, 7), Job("finish"),
+                                  Job("correct", 5, 7)]
+
+
+class FailingReader(ArrayReader):
+    def read(self, start, stop, out=None):
+        if start >= 16:
+            raise OSError("disk went away")
+        return super().read(start, stop, out)
+
+
+def no_partial_files(folder):
+    names = os.listdir(folder) if os.path.exists(folder) else []
+    assert not [n for n in names if "partial" in n]
+    for n in names:  # every file present is a complete EXR
+        read_exr(os.path.join(folder, n))
+    return names
+
+
+def test_reader_error_stops_the_run_without_a_partial_file(tmp_path):
+    sim = sequences(1)[0]
+    out = tmp_path / "o"
+    with pytest.raises(OSError, match="disk went away"):
+        correct_sequences([FailingReader(sim.frames, name="s", bits=14)], str(out), device="cpu", chunk_frames=8)
+    names = no_partial_files(out)
+    assert len(names) <= 16 and "parameters.exr" not in names
+
+
+def test_writer_error_stops_the_run_without_a_partial_file(tmp_path, monkeypatch):
+    import nuc_warp.exr as exr
+
+    real = exr.write_exr
+
+    def failing(path, image, **kw):
+        if path.endswith("frame_000010.exr"):
+            # fail in the middle of writing: the temporary file exists, then is removed
+            raise OSError("no space left on device")
+        return real(path, image, **kw)
+
+    monkeypatch.setattr(exr, "write_exr", failing)
+    sim = sequences(1)[0]
+    out = tmp_path / "o"
+    with pytest.raises(OSError, match="no space left"):
+        correct_sequences([ArrayReader(sim.frames, name="s", bits=14)], str(out), device="cpu", chunk_frames=8,
+                          writer_threads=2)
+    names = no_partial_files(out)
+    assert "frame_000010.exr" not in names and "parameters.exr" not in names
