@@ -162,6 +162,54 @@ class BlockStatsCase(Case):
 CASES = {c.name: c for c in (LMSCase, RLSCase, BlockStatsCase)}
 
 
+def end_to_end(device: str, sequences: int, frames: int, height: int, width: int, writer_threads=None) -> dict:
+    """``correct_sequences`` on a batch of raw uint16 .npy files with EXR output
+    (half, zip) against writing the same EXR frames alone with the same pool."""
+    import shutil
+    import tempfile
+    from concurrent.futures import ThreadPoolExecutor
+
+    from nuc_warp.correct import correct_sequences
+    from nuc_warp.exr import FrameWriter
+    from nuc_warp.io import open_sequence
+
+    work = tempfile.mkdtemp(prefix="nuc-warp-bench-")
+    try:
+        rng = np.random.default_rng(0)
+        paths = []
+        for k in range(sequences):
+            path = os.path.join(work, f"seq{k:02d}.npy")
+            mm = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint16, shape=(frames, height, width))
+            base = rng.integers(2000, 3000, (height, width), dtype=np.uint16)
+            for t in range(frames):
+                mm[t] = base + rng.integers(0, 64, (height, width), dtype=np.uint16)
+            mm.flush()
+            del mm
+            paths.append(path)
+        threads = writer_threads or max(2, os.cpu_count() or 1)
+        readers = [open_sequence(p, bits=14) for p in paths]
+        t0 = time.perf_counter()
+        correct_sequences(readers, os.path.join(work, "out"), device=device, writer_threads=threads)
+        t_full = time.perf_counter() - t0
+        # the same EXR frames written alone (held in memory), same encoder settings and pool
+        from nuc_warp.exr import read_exr
+
+        corrected = [[read_exr(os.path.join(work, "out", f"seq{k:02d}", f"frame_{t:06d}.exr"))[0][:, :, 0]
+                      for t in range(frames)] for k in range(sequences)]
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(threads) as pool:
+            for k in range(sequences):
+                w = FrameWriter(os.path.join(work, "alone", f"s{k}"), frames)
+                list(pool.map(lambda t, w=w, k=k: w.write(t, corrected[k][t]), range(frames)))
+        t_alone = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    total = sequences * frames
+    return {"case": "end_to_end", "shape": [sequences, frames, height, width], "writer_threads": threads,
+            "exr_alone_fps": total / t_alone, "correct_fps": total / t_full,
+            "fraction_of_exr_rate": t_alone / t_full}
+
+
 def copy_bandwidth(dev, nbytes: int = 1 << 28) -> float:
     """Device-to-device copy rate of a large buffer, GB/s (bytes read + written)."""
     src = wp.zeros(nbytes // 4, dtype=wp.float32, device=dev)
@@ -242,12 +290,22 @@ def main(argv=None):
     p.add_argument("--size", nargs=3, type=int, action="append", metavar=("B", "H", "W"))
     p.add_argument("--quick", action="store_true", help="one size, few repetitions (< 1 min on CPU)")
     p.add_argument("--json", help="write the report as JSON to this path")
+    p.add_argument("--e2e", nargs=4, type=int, metavar=("SEQS", "FRAMES", "H", "W"),
+                   help="also run nuc-warp correct end to end on SEQS raw sequences (EXR output) against "
+                        "writing the EXR frames alone (--quick: 2 x 32 x 512 x 640)")
     args = p.parse_args(argv)
     wp.init()
     device = args.device or ("cuda:0" if wp.get_cuda_device_count() else "cpu")
     sizes = [tuple(s) for s in args.size] if args.size else (QUICK_SIZES if args.quick else DEFAULT_SIZES)
     print(f"nuc-warp bench on {device} ({wp.get_device(device).name}), warp {wp.__version__}")
     report = run(device, args.case, sizes, args.quick)
+    e2e = args.e2e or ((2, 32, 512, 640) if args.quick else None)
+    if e2e:
+        row = end_to_end(device, *e2e)
+        report["results"].append(row)
+        print(f"end_to_end {tuple(e2e)}: correct {row['correct_fps']:.1f} frames/s, EXR writing alone "
+              f"{row['exr_alone_fps']:.1f} frames/s ({row['fraction_of_exr_rate']:.0%}), "
+              f"{row['writer_threads']} writer threads", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)

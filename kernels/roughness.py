@@ -38,3 +38,56 @@ def sum_roughness_rows(
     sums[3 * r] = horizontal
     sums[3 * r + 1] = vertical
     sums[3 * r + 2] = absolute
+
+
+# The CPU path: the same sums as C++ loops that clang vectorises (Warp 1.19
+# does not vectorise its own CPU loops; see kernels/lms.py).
+ROUGHNESS_ROW_CPP = r"""
+    // 16 independent float32 lanes within the row (a vectorisable reduction
+    // without reassociating additions, so no fast-math), float64 across lanes
+    // and rows: a row of W values sums W/16 terms per lane in float32
+    const int W = width;
+    const float* __restrict f = frames.data + (long)r * W;
+    const bool has_below = r % height + 1 < height;
+    const float* __restrict below = has_below ? f + W : f;
+    float h[16], v[16], a[16];
+    for (int k = 0; k < 16; ++k) { h[k] = 0.0f; v[k] = 0.0f; a[k] = 0.0f; }
+    int j = 0;
+    for (; j + 16 < W; j += 16) {
+        for (int k = 0; k < 16; ++k) {
+            const float x = f[j + k], dh = f[j + k + 1] - x, dv = below[j + k] - x;
+            h[k] += dh < 0.0f ? -dh : dh;
+            v[k] += dv < 0.0f ? -dv : dv;
+            a[k] += x < 0.0f ? -x : x;
+        }
+    }
+    double hs = 0.0, vs = 0.0, as = 0.0;
+    for (int k = 0; k < 16; ++k) { hs += h[k]; vs += v[k]; as += a[k]; }
+    for (; j < W; ++j) {
+        const float x = f[j], dv = below[j] - x;
+        if (j + 1 < W) { const float dh = f[j + 1] - x; hs += dh < 0.0f ? -dh : dh; }
+        vs += dv < 0.0f ? -dv : dv;
+        as += x < 0.0f ? -x : x;
+    }
+    sums.data[3 * (long)r] = hs;
+    sums.data[3 * (long)r + 1] = vs;
+    sums.data[3 * (long)r + 2] = as;
+"""
+
+
+@wp.func_native(ROUGHNESS_ROW_CPP)
+def roughness_row_cpp(
+    frames: wp.array(dtype=wp.float32), height: int, width: int, r: int, sums: wp.array(dtype=wp.float64)
+): ...
+
+
+@wp.kernel
+def sum_roughness_rows_cpu(
+    frames: wp.array(dtype=wp.float32),
+    height: int,
+    width: int,
+    sums: wp.array(dtype=wp.float64),
+):
+    """``sum_roughness_rows`` for the CPU; launch over the rows."""
+    r = wp.tid()
+    roughness_row_cpp(frames, height, width, r, sums)

@@ -24,8 +24,8 @@ def roughness(frames: wp.array, height: int, width: int) -> np.ndarray:
 def launch_roughness(frames: wp.array, height: int, width: int, sums: wp.array) -> None:
     """Launch the per-row partial sums of ``roughness`` into ``sums`` (float64,
     at least 3 * rows) without waiting; read them with ``roughness_from_sums``."""
-    wp.launch(roughness_kernels.sum_roughness_rows, frames.shape[0] // width, inputs=[frames, height, width],
-              outputs=[sums], device=frames.device)
+    kernel = roughness_kernels.sum_roughness_rows_cpu if frames.device.is_cpu else roughness_kernels.sum_roughness_rows
+    wp.launch(kernel, frames.shape[0] // width, inputs=[frames, height, width], outputs=[sums], device=frames.device)
 
 
 def roughness_from_sums(sums: np.ndarray, height: int) -> np.ndarray:

@@ -4,14 +4,25 @@ import numpy as np
 import pytest
 import warp as wp
 
-from nuc_warp.metrics import fit_to_scene, psnr, roughness, roughness_numpy
+from nuc_warp.metrics import fit_to_scene, psnr, roughness, roughness_from_sums, roughness_numpy
 from nuc_warp.simulate import simulate_sequence
 
 
-def test_roughness_kernel_matches_numpy(device, rng):
-    images = rng.uniform(0.0, 1.0, (5, 13, 17)).astype(np.float32)
-    got = roughness(wp.array(images.ravel(), dtype=wp.float32, device=device), 13, 17)
-    np.testing.assert_allclose(got, roughness_numpy(images), rtol=1e-6)
+@pytest.mark.parametrize("kernel", ["sum_roughness_rows", "sum_roughness_rows_cpu"])
+def test_roughness_kernels_match_numpy(device, rng, kernel):
+    from nuc_warp.kernels import roughness as roughness_kernels
+
+    if kernel.endswith("_cpu") and not wp.get_device(device).is_cpu:
+        pytest.skip("CPU path")
+    for h, w in ((13, 17), (9, 640)):  # 640: the CPU kernel's float32 lanes within a row
+        images = rng.uniform(-0.5, 1.0, (5, h, w)).astype(np.float32)
+        frames = wp.array(images.ravel(), dtype=wp.float32, device=device)
+        sums = wp.empty(3 * 5 * h, dtype=wp.float64, device=device)
+        wp.launch(getattr(roughness_kernels, kernel), 5 * h, inputs=[frames, h, w], outputs=[sums], device=device)
+        got = roughness_from_sums(sums.numpy(), h)
+        np.testing.assert_allclose(got, roughness_numpy(images), rtol=1e-6)
+        if kernel == "sum_roughness_rows_cpu" or not wp.get_device(device).is_cpu:
+            np.testing.assert_allclose(roughness(frames, h, w), got, rtol=1e-12)
 
 
 def test_roughness_of_known_images():
