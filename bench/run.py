@@ -103,6 +103,17 @@ class LMSCase(Case):
         return g - 0.05 * err * y, o - 0.05 * err, x
 
 
+class LMSOnePixelCase(LMSCase):
+    """LMS with one pixel per thread (update_lms_3x3), to compare on CUDA
+    with the default 4 pixels per thread."""
+
+    name = "lms_px1"
+
+    def __init__(self, device, batch, height, width, rng):
+        super().__init__(device, batch, height, width, rng)
+        self.est.pixels_per_thread = 1
+
+
 class RLSCase(Case):
     """RLS step, 5x5 box filter: reads y, g, o, P (3); writes g, o, P (3), x
     (48 bytes/pixel; the row-filtered intermediate is extra traffic)."""
@@ -159,7 +170,7 @@ class BlockStatsCase(Case):
         return g * self.y + o
 
 
-CASES = {c.name: c for c in (LMSCase, RLSCase, BlockStatsCase)}
+CASES = {c.name: c for c in (LMSCase, LMSOnePixelCase, RLSCase, BlockStatsCase)}
 
 
 def end_to_end(device: str, sequences: int, frames: int, height: int, width: int, writer_threads=None) -> dict:
@@ -286,7 +297,7 @@ def _format(row) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default=None, help="cpu or cuda:N (default: cuda:0 when present)")
-    p.add_argument("--case", nargs="+", choices=sorted(CASES), default=sorted(CASES))
+    p.add_argument("--case", nargs="+", choices=sorted(CASES), default=["block_stats", "lms", "rls"])
     p.add_argument("--size", nargs=3, type=int, action="append", metavar=("B", "H", "W"))
     p.add_argument("--quick", action="store_true", help="one size, few repetitions (< 1 min on CPU)")
     p.add_argument("--json", help="write the report as JSON to this path")

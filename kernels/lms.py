@@ -19,7 +19,8 @@ Three kernels compute the same step (tests hold each to NumPy):
 
 * ``update_lms_pixels``: one thread per pixel, any radius.
 * ``update_lms_3x3``: one thread per pixel, radius 1 unrolled, coalesced flat
-  indexing: the CUDA path.
+  indexing; ``update_lms_3x3_x4`` the same for 4 pixels of a row per thread:
+  the CUDA paths (``LMSEstimator.pixels_per_thread``).
 * ``update_lms_image``: one thread per image running vectorisable C++ row
   loops (a ``wp.func_native`` snippet), radius 1, for Warp's CPU backend,
   which runs a launch as one serial loop. Column sums of 3 rows are formed
@@ -185,6 +186,93 @@ def update_lms_3x3(
     gain_out[p] = g - eta * err * y
     offset_out[p] = o - eta * err
     corrected[f + p] = x
+
+
+vec6 = wp.types.vector(length=6, dtype=wp.float32)
+
+
+@wp.kernel
+def update_lms_3x3_x4(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    gain_in: wp.array(dtype=wp.float32),
+    offset_in: wp.array(dtype=wp.float32),
+    height: int,
+    width: int,
+    cross: int,
+    step: float,
+    adaptive: int,
+    gain_out: wp.array(dtype=wp.float32),
+    offset_out: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+):
+    """``update_lms_3x3`` for 4 consecutive pixels of a row per thread; launch
+    over B*H*ceil(W/4). The 3 rows x 6 columns around the 4 pixels are
+    corrected once (18 corrections for 4 pixels instead of 36), which halves
+    the cached loads and the index arithmetic per pixel."""
+    t = wp.tid()
+    quads = (width + 3) / 4
+    r = t / quads  # image row over the batch
+    j0 = (t - r * quads) * 4
+    i = r % height
+    f = frame_offset
+    cs = vec6()  # 3-row sums of x, of y and of y^2 at columns j0-1 .. j0+4
+    cy = vec6()
+    cyy = vec6()
+    xc = vec6()  # the centre row's x and y
+    yc = vec6()
+    wc = vec6()  # 1 for columns inside the image
+    rows_in = float(0.0)
+    for di in range(-1, 2):
+        ii = i + di
+        w_row = float(0.0)
+        if ii >= 0 and ii < height:
+            w_row = 1.0
+        rows_in += w_row
+        row = (r + wp.clamp(ii, 0, height - 1) - i) * width
+        for c in range(6):
+            jj = j0 - 1 + c
+            w = w_row
+            if jj < 0 or jj >= width:
+                w = 0.0
+            n = row + wp.clamp(jj, 0, width - 1)
+            y = frames[f + n]
+            x = gain_in[n] * y + offset_in[n]
+            cs[c] = cs[c] + w * x
+            cy[c] = cy[c] + w * y
+            cyy[c] = cyy[c] + w * y * y
+            if di == 0:
+                xc[c] = x
+                yc[c] = y
+                wc[c] = w
+    for k in range(4):
+        j = j0 + k
+        if j < width:
+            p = r * width + j
+            total = float(0.0)
+            count = float(0.0)
+            sum_y = float(0.0)
+            sum_yy = float(0.0)
+            n_var = float(0.0)
+            if cross == 0:
+                total = wc[k] * cs[k] + cs[k + 1] + wc[k + 2] * cs[k + 2]
+                count = rows_in * (wc[k] + 1.0 + wc[k + 2])
+                sum_y = wc[k] * cy[k] + cy[k + 1] + wc[k + 2] * cy[k + 2]
+                sum_yy = wc[k] * cyy[k] + cyy[k + 1] + wc[k + 2] * cyy[k + 2]
+                n_var = count
+            else:
+                total = wc[k] * xc[k] + wc[k + 2] * xc[k + 2] + cs[k + 1] - xc[k + 1]
+                count = rows_in - 1.0 + wc[k] + wc[k + 2]
+                sum_y = wc[k] * yc[k] + wc[k + 2] * yc[k + 2] + cy[k + 1]
+                sum_yy = wc[k] * yc[k] * yc[k] + wc[k + 2] * yc[k + 2] * yc[k + 2] + cyy[k + 1]
+                n_var = count + 1.0
+            eta = adapted_step(step, adaptive, sum_y, sum_yy, n_var)
+            x = xc[k + 1]
+            y = yc[k + 1]
+            err = x - total / count
+            gain_out[p] = gain_in[p] - eta * err * y
+            offset_out[p] = offset_in[p] - eta * err
+            corrected[f + p] = x
 
 
 # One image per call: the row loops below are plain C++ that clang

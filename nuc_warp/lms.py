@@ -57,6 +57,7 @@ class LMSEstimator(Estimator):
         self._scratch = wp.empty(4 * batch * width if self.use_image_kernel else 1, dtype=wp.float32,
                                  device=self.device)
         self.use_3x3_kernel = True  # elsewhere, a 3x3 window runs the unrolled per-pixel kernel
+        self.pixels_per_thread = 4  # 1 or 4: update_lms_3x3 or update_lms_3x3_x4
 
     @property
     def parameters(self) -> dict:
@@ -76,10 +77,14 @@ class LMSEstimator(Estimator):
                               self.step_size, int(self.adaptive), self._scratch],
                       outputs=outputs, device=self.device)
         elif self.window == 3 and self.use_3x3_kernel:
-            wp.launch(lms_kernels.update_lms_3x3, self.num_pixels,
-                      inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, cross,
-                              self.step_size, int(self.adaptive)],
-                      outputs=outputs, device=self.device)
+            inputs = [frames, frame_offset, self.gain, self.offset, self.height, self.width, cross, self.step_size,
+                      int(self.adaptive)]
+            if self.pixels_per_thread == 4:
+                wp.launch(lms_kernels.update_lms_3x3_x4, self.batch * self.height * ((self.width + 3) // 4),
+                          inputs=inputs, outputs=outputs, device=self.device)
+            else:
+                wp.launch(lms_kernels.update_lms_3x3, self.num_pixels, inputs=inputs, outputs=outputs,
+                          device=self.device)
         else:
             wp.launch(lms_kernels.update_lms_pixels, self.num_pixels,
                       inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width,
