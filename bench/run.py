@@ -105,13 +105,21 @@ class LMSCase(Case):
 
 class LMSOnePixelCase(LMSCase):
     """LMS with one pixel per thread (update_lms_3x3), to compare on CUDA
-    with the default 4 pixels per thread."""
+    with the default strips of 32 pixels per thread."""
 
     name = "lms_px1"
+    pixels_per_thread = 1
 
     def __init__(self, device, batch, height, width, rng):
         super().__init__(device, batch, height, width, rng)
-        self.est.pixels_per_thread = 1
+        self.est.pixels_per_thread = self.pixels_per_thread
+
+
+class LMSFourPixelCase(LMSOnePixelCase):
+    """LMS with 4 pixels of a row per thread (update_lms_3x3_x4)."""
+
+    name = "lms_px4"
+    pixels_per_thread = 4
 
 
 class RLSCase(Case):
@@ -170,7 +178,7 @@ class BlockStatsCase(Case):
         return g * self.y + o
 
 
-CASES = {c.name: c for c in (LMSCase, LMSOnePixelCase, RLSCase, BlockStatsCase)}
+CASES = {c.name: c for c in (LMSCase, LMSOnePixelCase, LMSFourPixelCase, RLSCase, BlockStatsCase)}
 
 
 def end_to_end(device: str, sequences: int, frames: int, height: int, width: int, writer_threads=None) -> dict:

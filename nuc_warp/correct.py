@@ -201,35 +201,40 @@ def _correct_group(readers, writers, estimator, chunk_frames, units, summary, ba
     rough_corr = np.zeros(batch)
     scales = [np.float32(r.full_scale if units == "counts" else 1.0) for r in readers]
 
-    def write(w, index, frame, scale):
-        w.write(index, frame * scale)
+    def write(w, index, frame):
+        w.write(index, frame)
         if bar is not None:
             bar.update(1)
 
     def on_chunk(start, corrected, raw, corr):
         rough_raw[:] += raw.sum(axis=0)
         rough_corr[:] += corr.sum(axis=0)
-        return [pool.submit(write, w, start + t, corrected[t, b], scales[b])
+        for b, scale in enumerate(scales):
+            if scale != 1.0:  # in place: the chunk buffer is the pipeline's own
+                np.multiply(corrected[:, b], scale, out=corrected[:, b])
+        return [pool.submit(write, w, start + t, corrected[t, b])
                 for t in range(corrected.shape[0]) for b, w in enumerate(writers)]
 
-    run_chunks(readers, estimator, chunk_frames, on_chunk, use_graphs=use_graphs)
+    run_chunks(readers, estimator, chunk_frames, on_chunk, depth=3, use_graphs=use_graphs)
     for info, w in zip(infos, writers):
         info.frames_written = w.written
     estimator.finish()
     gain, offset = estimator.parameter_maps()
     invalid = estimator.invalid_mask()
+    maps = []
     for b, (r, w) in enumerate(zip(readers, writers)):
-        scale = r.full_scale if units == "counts" else 1.0
-        planes, channels = [gain[b], offset[b] * scale], ["gain", "offset"]
+        planes, channels = [gain[b], offset[b] * scales[b]], ["gain", "offset"]
         if invalid is not None:
             planes.append(invalid[b].astype(np.float32))
             channels.append("invalid")
             infos[b].invalid_pixels = int(invalid[b].sum())
-        write_exr(os.path.join(w.folder, "parameters.exr"), np.stack(planes, axis=-1), pixel_type="float",
-                  compression=w.compression, channels=tuple(channels),
-                  attributes={**w.attributes, "nucwarp:frames": num_frames})
+        maps.append(pool.submit(write_exr, os.path.join(w.folder, "parameters.exr"), np.stack(planes, axis=-1),
+                                pixel_type="float", compression=w.compression, channels=tuple(channels),
+                                attributes={**w.attributes, "nucwarp:frames": num_frames}))
         infos[b].roughness_raw = rough_raw[b] / num_frames
         infos[b].roughness_corrected = rough_corr[b] / num_frames
+    for f in maps:
+        f.result()
     summary.sequences.extend(infos)
 
 

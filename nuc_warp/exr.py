@@ -78,7 +78,7 @@ def write_exr(path: str, image: np.ndarray, *, pixel_type: str = "half", compres
     spec.channelnames = tuple(channels) if channels else (("Y",) if nchannels == 1 else spec.channelnames)
     spec.attribute("compression", compression)
     for key, value in (attributes or {}).items():
-        spec.attribute(key, _attribute_value(value))
+        spec.attribute(key, _attribute_value(value))  # idempotent on converted values
 
     folder, name = os.path.split(path)
     tmp = os.path.join(folder, f".{name}.{os.getpid()}.partial.exr")
@@ -137,7 +137,8 @@ class FrameWriter:
         self.digits = max(6, len(str(num_frames - 1)))
         self.pixel_type = pixel_type
         self.compression = compression
-        self.attributes = dict(attributes or {})
+        # converted once: every frame carries them
+        self.attributes = {k: _attribute_value(v) for k, v in (attributes or {}).items()}
         self.overwrite = overwrite
         self.written = 0
         self._lock = threading.Lock()

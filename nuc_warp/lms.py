@@ -57,7 +57,9 @@ class LMSEstimator(Estimator):
         self._scratch = wp.empty(4 * batch * width if self.use_image_kernel else 1, dtype=wp.float32,
                                  device=self.device)
         self.use_3x3_kernel = True  # elsewhere, a 3x3 window runs the unrolled per-pixel kernel
-        self.pixels_per_thread = 4  # 1 or 4: update_lms_3x3 or update_lms_3x3_x4
+        # CUDA kernel variant: 1, 4 or 32 pixels per thread (update_lms_3x3,
+        # update_lms_3x3_x4, update_lms_3x3_strip); bench/ compares them
+        self.pixels_per_thread = 32
 
     @property
     def parameters(self) -> dict:
@@ -79,7 +81,11 @@ class LMSEstimator(Estimator):
         elif self.window == 3 and self.use_3x3_kernel:
             inputs = [frames, frame_offset, self.gain, self.offset, self.height, self.width, cross, self.step_size,
                       int(self.adaptive)]
-            if self.pixels_per_thread == 4:
+            if self.pixels_per_thread == 32:
+                strips = (self.height + lms_kernels.TILE_ROWS - 1) // lms_kernels.TILE_ROWS
+                wp.launch(lms_kernels.update_lms_3x3_strip, self.batch * strips * ((self.width + 3) // 4),
+                          inputs=inputs, outputs=outputs, device=self.device)
+            elif self.pixels_per_thread == 4:
                 wp.launch(lms_kernels.update_lms_3x3_x4, self.batch * self.height * ((self.width + 3) // 4),
                           inputs=inputs, outputs=outputs, device=self.device)
             else:
