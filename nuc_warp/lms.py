@@ -58,8 +58,9 @@ class LMSEstimator(Estimator):
                                  device=self.device)
         self.use_3x3_kernel = True  # elsewhere, a 3x3 window runs the unrolled per-pixel kernel
         # CUDA kernel variant: 1, 4 or 32 pixels per thread (update_lms_3x3,
-        # update_lms_3x3_x4, update_lms_3x3_strip); bench/ compares them
-        self.pixels_per_thread = 32
+        # update_lms_3x3_x4, update_lms_3x3_strip); bench/ compares them: on an
+        # H100 at (16, 512, 640), 4 ran at 42 % of copy, 1 at 37 %, 32 at 8 %
+        self.pixels_per_thread = 4
 
     @property
     def parameters(self) -> dict:
