@@ -37,3 +37,16 @@ def apply_correction(
     """corrected = g*y + o for one frame of a batch starting at frame_offset."""
     p = wp.tid()
     corrected[frame_offset + p] = gain[p] * frames[frame_offset + p] + offset[p]
+
+
+@wp.kernel
+def scale_images(
+    images: wp.array(dtype=wp.float32),
+    image_pixels: int,
+    batch: int,
+    scales: wp.array(dtype=wp.float32),
+):
+    """images *= scales[image % batch] in place: stacked frames of a batch of
+    ``batch`` images of ``image_pixels`` values each (output units)."""
+    p = wp.tid()
+    images[p] = images[p] * scales[(p / image_pixels) % batch]

@@ -209,13 +209,10 @@ def _correct_group(readers, writers, estimator, chunk_frames, units, summary, ba
     def on_chunk(start, corrected, raw, corr):
         rough_raw[:] += raw.sum(axis=0)
         rough_corr[:] += corr.sum(axis=0)
-        for b, scale in enumerate(scales):
-            if scale != 1.0:  # in place: the chunk buffer is the pipeline's own
-                np.multiply(corrected[:, b], scale, out=corrected[:, b])
         return [pool.submit(write, w, start + t, corrected[t, b])
                 for t in range(corrected.shape[0]) for b, w in enumerate(writers)]
 
-    run_chunks(readers, estimator, chunk_frames, on_chunk, depth=3, use_graphs=use_graphs)
+    run_chunks(readers, estimator, chunk_frames, on_chunk, depth=3, use_graphs=use_graphs, scales=scales)
     for info, w in zip(infos, writers):
         info.frames_written = w.written
     estimator.finish()

@@ -22,7 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .kernels import parameters as parameter_kernels
 from .metrics import launch_roughness, roughness_from_sums
+
+BUFFER_BYTES = 128 << 20  # the most one staging or output buffer holds
 
 
 @dataclass(frozen=True)
@@ -53,19 +56,29 @@ def plan_jobs(num_frames: int, chunk_frames: int, lookahead: int) -> list:
 _STOP = object()
 
 
+def chunk_length(chunk_frames: int, image_values: int) -> int:
+    """Frames per chunk: ``chunk_frames``, capped so that a buffer of a whole
+    batch stays under BUFFER_BYTES (pinned memory is slow to allocate), and
+    even where possible (LMS graphs need an even number of ping-pong swaps)."""
+    n = max(1, min(chunk_frames, BUFFER_BYTES // (4 * image_values)))
+    return n - 1 if n > 1 and n % 2 else n
+
+
 def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: int = 2,
-               use_graphs: bool = True) -> None:
+               use_graphs: bool = True, scales=None) -> None:
     """Stream every reader's frames through ``estimator``.
 
     Args:
         readers: ``FrameReader``s of the same shape (T, H, W), one per batch
             member, in the estimator's batch order.
         estimator: an ``Estimator`` for (B, H, W).
-        chunk_frames: frames per chunk.
+        chunk_frames: frames per chunk (see ``chunk_length``).
         on_chunk: ``f(start, corrected, rough_raw, rough_corrected)`` called in
             this thread for each corrected chunk: corrected float32
             (n, B, H, W) (valid until the returned futures are done),
             roughness float64 (n, B). Returns a list of futures (the writes).
+        scales: per batch member, a factor applied to the corrected frames
+            before ``on_chunk`` (on the device on CUDA), e.g. the full scale.
         depth: chunks in flight between stages.
         use_graphs: replay each full chunk from a CUDA graph when the
             estimator allows it (``Estimator.graph_safe``).
@@ -75,8 +88,12 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
     n_pix = batch * height * width
     dev = estimator.device
     cuda = dev.is_cuda
+    chunk_frames = chunk_length(chunk_frames, n_pix)
     jobs = plan_jobs(num_frames, chunk_frames, estimator.lookahead)
     size = chunk_frames * n_pix
+    scales = np.ones(batch, np.float32) if scales is None else np.asarray(scales, dtype=np.float32)
+    scale_dev = wp.array(scales, dtype=wp.float32, device=dev)
+    rescale = bool((scales != 1.0).any())
 
     def host_buffer():
         return wp.empty(size, dtype=wp.float32, device="cpu", pinned=cuda)
@@ -173,6 +190,9 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
                 wp.capture_launch(graph)
             else:
                 step(frames, corrected)
+            if cuda and rescale:
+                wp.launch(parameter_kernels.scale_images, count,
+                          inputs=[corrected, height * width, batch, scale_dev], device=dev)
             if cuda:
                 wp.copy(out, corrected, count=count)
             wp.synchronize_device(dev)
@@ -181,6 +201,8 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
             rough_raw = roughness_from_sums(sums_raw.numpy()[: 3 * rows], height).reshape(n, batch)
             rough_corr = roughness_from_sums(sums_corr.numpy()[: 3 * rows], height).reshape(n, batch)
             host = out.numpy()[:count].reshape(n, batch, height, width)
+            if rescale and not cuda:
+                host *= scales[None, :, None, None]
             pending[slot] = list(on_chunk(job.start, host, rough_raw, rough_corr))
             slot = (slot + 1) % len(out_ring)
         for futures in pending:
