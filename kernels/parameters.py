@@ -50,3 +50,30 @@ def scale_images(
     ``batch`` images of ``image_pixels`` values each (output units)."""
     p = wp.tid()
     images[p] = images[p] * scales[(p / image_pixels) % batch]
+
+
+@wp.kernel
+def normalise_counts_u16(
+    counts: wp.array(dtype=wp.uint16),
+    image_pixels: int,
+    batch: int,
+    inv_scales: wp.array(dtype=wp.float32),
+    frames: wp.array(dtype=wp.float32),
+):
+    """frames = counts / full_scale[image % batch]: raw uint16 counts copied to
+    the device as they are (half the bytes of float32) and normalised there."""
+    p = wp.tid()
+    frames[p] = wp.float32(counts[p]) * inv_scales[(p / image_pixels) % batch]
+
+
+@wp.kernel
+def normalise_counts_u8(
+    counts: wp.array(dtype=wp.uint8),
+    image_pixels: int,
+    batch: int,
+    inv_scales: wp.array(dtype=wp.float32),
+    frames: wp.array(dtype=wp.float32),
+):
+    """``normalise_counts_u16`` for uint8 counts."""
+    p = wp.tid()
+    frames[p] = wp.float32(counts[p]) * inv_scales[(p / image_pixels) % batch]

@@ -26,6 +26,9 @@ from .kernels import parameters as parameter_kernels
 from .metrics import launch_roughness, roughness_from_sums
 
 BUFFER_BYTES = 128 << 20  # the most one staging or output buffer holds
+# integer sources staged as raw counts and normalised on the GPU
+RAW_STAGING = {np.dtype(np.uint16): (wp.uint16, "normalise_counts_u16"),
+               np.dtype(np.uint8): (wp.uint8, "normalise_counts_u8")}
 
 
 @dataclass(frozen=True)
@@ -95,12 +98,17 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
     scale_dev = wp.array(scales, dtype=wp.float32, device=dev)
     rescale = bool((scales != 1.0).any())
 
-    def host_buffer():
-        return wp.empty(size, dtype=wp.float32, device="cpu", pinned=cuda)
+    def host_buffer(dtype=wp.float32):
+        return wp.empty(size, dtype=dtype, device="cpu", pinned=cuda)
 
+    # On CUDA, integer counts of one dtype travel as they are and are
+    # normalised on the device: the reader thread only copies, and the
+    # host-to-device copy moves 2 (or 1) bytes per pixel instead of 4.
+    dtypes = {r.dtype for r in readers}
+    raw = RAW_STAGING.get(dtypes.pop()) if cuda and len(dtypes) == 1 else None
     free_in = queue.Queue()
     for _ in range(depth + 1):
-        free_in.put(host_buffer())
+        free_in.put(host_buffer(raw[0] if raw else wp.float32))
     ready = queue.Queue(maxsize=depth)
     stop = threading.Event()
 
@@ -130,7 +138,10 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
                     return
                 view = buf.numpy()[: (job.stop - job.start) * n_pix].reshape(-1, batch, height, width)
                 for b, r in enumerate(readers):
-                    r.read(job.start, job.stop, out=view[:, b])
+                    if raw:
+                        view[:, b] = r.read_counts(job.start, job.stop)
+                    else:
+                        r.read(job.start, job.stop, out=view[:, b])
                 put((job, buf))
             put(_STOP)
         except BaseException as exc:  # handed to the main thread
@@ -140,6 +151,10 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
     out_ring = [host_buffer() for _ in range(depth + 1)]
     pending = [[] for _ in out_ring]
     dev_in = wp.empty(size, dtype=wp.float32, device=dev) if cuda else None
+    if raw:
+        dev_counts = wp.empty(size, dtype=raw[0], device=dev)
+        inv_scales = wp.array([1.0 / r.full_scale for r in readers], dtype=wp.float32, device=dev)
+        normalise = getattr(parameter_kernels, raw[1])
     dev_out = wp.empty(size, dtype=wp.float32, device=dev) if cuda else None
     sums_raw = wp.empty(3 * chunk_frames * batch * height, dtype=wp.float64, device=dev)
     sums_corr = wp.empty_like(sums_raw)
@@ -170,7 +185,12 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
             count = n * n_pix
             _wait(pending[slot])
             out = out_ring[slot]
-            if cuda:
+            if raw:
+                wp.copy(dev_counts, buf, count=count)
+                wp.launch(normalise, count, inputs=[dev_counts, height * width, batch, inv_scales], outputs=[dev_in],
+                          device=dev)
+                frames, corrected = dev_in[:count], dev_out[:count]
+            elif cuda:
                 wp.copy(dev_in, buf, count=count)
                 frames, corrected = dev_in[:count], dev_out[:count]
             else:
