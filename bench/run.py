@@ -32,6 +32,7 @@ wp.config.log_level = wp.LOG_WARNING
 
 from nuc_warp.estimator import to_device_frames  # noqa: E402
 from nuc_warp.lms import LMSEstimator  # noqa: E402
+from nuc_warp.model import CorrelationAccumulator  # noqa: E402
 from nuc_warp.reference import lms_step_fast, rls_step  # noqa: E402
 from nuc_warp.rls import RLSEstimator, filter_taps  # noqa: E402
 from nuc_warp.statistical import StatisticalEstimator  # noqa: E402
@@ -178,7 +179,74 @@ class BlockStatsCase(Case):
         return g * self.y + o
 
 
-CASES = {c.name: c for c in (LMSCase, LMSOnePixelCase, LMSFourPixelCase, RLSCase, BlockStatsCase)}
+class CorrelationCase(Case):
+    """Model: add one sample of X = [a, b] to the per-pixel float64 moments
+    (reads a, b and 13 float64 of state, writes the state: 216 bytes/pixel)."""
+
+    name = "correlation"
+    bytes_per_pixel = 8 + 2 * 13 * 8
+
+    def __init__(self, device, batch, height, width, rng):
+        super().__init__(device, batch, height, width, rng)
+        n = batch * height * width
+        a = (1.0 + 0.05 * rng.standard_normal(n)).astype(np.float32)
+        b = (0.05 * rng.standard_normal(n)).astype(np.float32)
+        self.acc = CorrelationAccumulator(n, self.device)
+        self.a, self.b = wp.array(a, device=self.device), wp.array(b, device=self.device)
+        self.acc.add(self.a, self.b)
+        x = np.stack([a, b], axis=1).astype(np.float64)
+        self.np_state = [x.copy(), x.copy(), np.zeros((n, 2)), np.zeros((n, 2, 2)), np.zeros((n, 2, 2))]
+        self.x = x
+
+    def warp_step(self):
+        self.acc.add(self.a, self.b)
+
+    def numpy_step(self):
+        shift, last, s, s0, s1 = self.np_state
+        z = self.x - shift
+        s1 += (last - shift)[:, :, None] * z[:, None, :]
+        s += z
+        s0 += z[:, :, None] * z[:, None, :]
+        last[:] = self.x
+
+
+class FitCase(Case):
+    """Model: the per-pixel fit (Phi = R(1)' R(0)^-1, eigenvalues, Q, UDU')
+    against NumPy's linalg.inv + linalg.eigvals of the same matrices."""
+
+    name = "fit"
+    bytes_per_pixel = 8 * (4 + 4 + 2) + 8 * (4 + 4 + 1 + 1 + 4 + 1 + 2 + 2 + 2) + 4
+
+    def __init__(self, device, batch, height, width, rng):
+        super().__init__(device, batch, height, width, rng)
+        n = batch * height * width
+        m = rng.normal(0, 1, (n, 2, 2))
+        self.r0 = m @ m.transpose(0, 2, 1) + 0.5 * np.eye(2)
+        self.r1 = rng.normal(0, 0.5, (n, 2, 2))
+        self.mean = rng.normal(0, 1, (n, 2))
+        from nuc_warp.kernels import mat22
+
+        self.kernel = mat22.fit_transition
+        self.inputs = [wp.array(self.r0, dtype=wp.mat22d, device=self.device),
+                       wp.array(self.r1, dtype=wp.mat22d, device=self.device),
+                       wp.array(self.mean, dtype=wp.vec2d, device=self.device), 1e10]
+        self.outputs = [wp.empty(n, dtype=t, device=self.device) for t in
+                        (wp.mat22d, wp.vec4d, wp.float64, wp.float64, wp.mat22d, wp.float64, wp.vec2d, wp.vec2d,
+                         wp.vec2d, wp.int32)]
+        self.n = n
+
+    def warp_step(self):
+        wp.launch(self.kernel, self.n, inputs=self.inputs, outputs=self.outputs, device=self.device)
+
+    def numpy_step(self):
+        phi = self.r1.transpose(0, 2, 1) @ np.linalg.inv(self.r0)
+        ev = np.linalg.eigvals(phi)
+        q = self.r0 - phi @ self.r0 @ phi.transpose(0, 2, 1)
+        return phi, ev, np.abs(ev).max(axis=1), np.linalg.det(phi), q[:, 0, 1] / q[:, 1, 1]
+
+
+CASES = {c.name: c for c in (LMSCase, LMSOnePixelCase, LMSFourPixelCase, RLSCase, BlockStatsCase,
+                             CorrelationCase, FitCase)}
 
 
 def end_to_end(device: str, sequences: int, frames: int, height: int, width: int, writer_threads=None) -> dict:
@@ -305,7 +373,8 @@ def _format(row) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default=None, help="cpu or cuda:N (default: cuda:0 when present)")
-    p.add_argument("--case", nargs="+", choices=sorted(CASES), default=["block_stats", "lms", "rls"])
+    p.add_argument("--case", nargs="+", choices=sorted(CASES),
+                   default=["block_stats", "lms", "rls", "correlation", "fit"])
     p.add_argument("--size", nargs=3, type=int, action="append", metavar=("B", "H", "W"))
     p.add_argument("--quick", action="store_true", help="one size, few repetitions (< 1 min on CPU)")
     p.add_argument("--json", help="write the report as JSON to this path")

@@ -61,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--tmin", type=float, help="irradiance minimum, normalised units (default: estimated)")
     st.add_argument("--tmax", type=float, help="irradiance maximum, normalised units (default: estimated)")
     st.add_argument("--noise-var", type=float, default=0.0, help="read-noise variance, normalised units^2 (0)")
+    st.add_argument("--noise-var-from", metavar="FLATFIELD",
+                    help="estimate the read-noise variance from a flat-field sequence (same input options)")
     st.add_argument("--smoothing", type=float, default=0.0, help="blend with the previous block, in [0, 1) (0)")
     st.add_argument("--noncausal", action="store_true",
                     help="correct each block with its own estimate (reads the input twice)")
@@ -123,7 +125,17 @@ def method_parameters(args) -> dict:
     if args.method == "rls":
         return {"forgetting": args.forgetting, "delta": args.delta, "window": args.window or 5,
                 "filter": args.filter, "sigma": args.sigma}
-    return {"block": args.block, "t_min": args.tmin, "t_max": args.tmax, "noise_var": args.noise_var,
+    noise_var = args.noise_var
+    if args.noise_var_from:
+        from .io import open_sequence
+        from .statistical import temporal_noise_variance
+
+        flat = open_sequence(args.noise_var_from, shape=args.shape, dtype=args.dtype, header_bytes=args.header_bytes,
+                             frame_header_bytes=args.frame_header_bytes, bits=args.bits, full_scale=args.full_scale)
+        noise_var = temporal_noise_variance(flat)
+        print(f"read-noise variance from {args.noise_var_from}: {noise_var:.4g} (normalised units^2)",
+              file=sys.stderr)
+    return {"block": args.block, "t_min": args.tmin, "t_max": args.tmax, "noise_var": noise_var,
             "smoothing": args.smoothing, "causal": not args.noncausal}
 
 

@@ -180,10 +180,25 @@ class StatisticalEstimator(Estimator):
         return self.invalid.numpy().reshape(self.batch, self.height, self.width).astype(np.uint8)
 
 
-def temporal_noise_variance(frames: np.ndarray) -> float:
-    """sigma_v^2 from a flat-field (static, uniform) sequence (T, H, W) in
-    normalised units: the mean over pixels of the temporal variance."""
-    f = np.asarray(frames, dtype=np.float64)
-    if f.ndim != 3 or f.shape[0] < 2:
-        raise InputError(f"need a flat-field sequence (T >= 2, H, W), got shape {f.shape}")
-    return float(f.var(axis=0, ddof=1).mean())
+def temporal_noise_variance(frames, chunk_frames: int = 64) -> float:
+    """sigma_v^2 from a flat-field (static, uniform) sequence in normalised
+    units: the mean over pixels of each pixel's temporal variance (unbiased).
+
+    Args:
+        frames: an array (T, H, W) already in normalised units, or a
+            ``FrameReader`` (streamed in chunks, float64 sums).
+    """
+    from .io import ArrayReader, FrameReader
+
+    reader = frames if isinstance(frames, FrameReader) else ArrayReader(np.asarray(frames), full_scale=1.0)
+    if reader.num_frames < 2:
+        raise InputError(f"need a flat-field sequence of at least 2 frames, got {reader.num_frames}")
+    shift = reader.read(0, 1)[0].astype(np.float64)
+    s1 = np.zeros_like(shift)
+    s2 = np.zeros_like(shift)
+    for _, chunk in reader.chunks(chunk_frames):
+        d = chunk.astype(np.float64) - shift
+        s1 += d.sum(axis=0)
+        s2 += (d * d).sum(axis=0)
+    n = reader.num_frames
+    return float(((s2 - s1 * s1 / n) / (n - 1)).mean())

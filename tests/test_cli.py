@@ -51,7 +51,7 @@ def test_simulate_then_correct(tmp_path):
     truth = np.load(tmp_path / "sim_truth.npz")
     assert np.load(tmp_path / "sim.npy").shape == truth["scene"].shape == (20, 24, 32)
     for method, extra in (("lms", []), ("rls", ["--forgetting", "0.99", "--filter", "gaussian"]),
-                          ("statistical", ["--block", "8", "--noncausal"])):
+                          ("statistical", ["--block", "8", "--noncausal", "--noise-var-from", "sim.npy"])):
         result = run_cli("correct", "sim.npy", "--bits", "14", "-o", method, "--quiet", "--device", "cpu",
                          "--method", method, *extra, cwd=tmp_path)
         assert result.returncode == 0, result.stderr

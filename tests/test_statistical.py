@@ -120,6 +120,19 @@ def test_estimated_range_equalises_the_pixels(device):
     assert est.t_max - est.t_min == pytest.approx(0.3, rel=0.05)
 
 
+def test_noise_variance_from_a_flat_field(rng):
+    from nuc_warp.io import ArrayReader
+    from nuc_warp.statistical import temporal_noise_variance
+
+    sigma = 3.0  # counts
+    flat = np.clip(np.rint(2000 + rng.normal(0, 40, (1, 16, 20)) + rng.normal(0, sigma, (300, 16, 20))), 0,
+                   65535).astype(np.uint16)
+    got = temporal_noise_variance(ArrayReader(flat, bits=14), chunk_frames=7)
+    expected = flat.astype(np.float64).var(axis=0, ddof=1).mean() / (2**14 - 1) ** 2
+    assert got == pytest.approx(expected, rel=1e-9)
+    assert np.sqrt(got) * (2**14 - 1) == pytest.approx(np.sqrt(sigma**2 + 1 / 12), rel=0.05)  # + quantisation
+
+
 def test_bad_statistical_parameters():
     for kw in ({"block": 1}, {"t_min": 0.5}, {"t_min": 0.5, "t_max": 0.4}, {"noise_var": -1.0},
                {"smoothing": 1.0}):
