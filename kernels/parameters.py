@@ -4,6 +4,8 @@ Correction ``x = g*y + o``; detector model ``y = a*T + b``: ``a = 1/g`` and
 ``b = -o/g``. All arrays float32, flat (B*H*W,).
 """
 
+from typing import Any
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -53,27 +55,19 @@ def scale_images(
 
 
 @wp.kernel
-def normalise_counts_u16(
-    counts: wp.array(dtype=wp.uint16),
+def normalise_counts(
+    counts: wp.array(dtype=Any),
     image_pixels: int,
     batch: int,
     inv_scales: wp.array(dtype=wp.float32),
     frames: wp.array(dtype=wp.float32),
 ):
-    """frames = counts / full_scale[image % batch]: raw uint16 counts copied to
-    the device as they are (half the bytes of float32) and normalised there."""
+    """frames = counts / full_scale[image % batch]: raw integer counts (uint8
+    or uint16, see the overloads) copied to the device as they are, fewer
+    bytes than float32, and normalised there."""
     p = wp.tid()
     frames[p] = wp.float32(counts[p]) * inv_scales[(p / image_pixels) % batch]
 
 
-@wp.kernel
-def normalise_counts_u8(
-    counts: wp.array(dtype=wp.uint8),
-    image_pixels: int,
-    batch: int,
-    inv_scales: wp.array(dtype=wp.float32),
-    frames: wp.array(dtype=wp.float32),
-):
-    """``normalise_counts_u16`` for uint8 counts."""
-    p = wp.tid()
-    frames[p] = wp.float32(counts[p]) * inv_scales[(p / image_pixels) % batch]
+for _count_type in (wp.uint8, wp.uint16):
+    wp.overload(normalise_counts, {"counts": wp.array(dtype=_count_type)})

@@ -27,8 +27,7 @@ from .metrics import launch_roughness, roughness_from_sums
 
 BUFFER_BYTES = 128 << 20  # the most one staging or output buffer holds
 # integer sources staged as raw counts and normalised on the GPU
-RAW_STAGING = {np.dtype(np.uint16): (wp.uint16, "normalise_counts_u16"),
-               np.dtype(np.uint8): (wp.uint8, "normalise_counts_u8")}
+RAW_STAGING = {np.dtype(np.uint16): wp.uint16, np.dtype(np.uint8): wp.uint8}
 
 
 @dataclass(frozen=True)
@@ -108,7 +107,7 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
     raw = RAW_STAGING.get(dtypes.pop()) if cuda and len(dtypes) == 1 else None
     free_in = queue.Queue()
     for _ in range(depth + 1):
-        free_in.put(host_buffer(raw[0] if raw else wp.float32))
+        free_in.put(host_buffer(raw or wp.float32))
     ready = queue.Queue(maxsize=depth)
     stop = threading.Event()
 
@@ -152,9 +151,8 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
     pending = [[] for _ in out_ring]
     dev_in = wp.empty(size, dtype=wp.float32, device=dev) if cuda else None
     if raw:
-        dev_counts = wp.empty(size, dtype=raw[0], device=dev)
+        dev_counts = wp.empty(size, dtype=raw, device=dev)
         inv_scales = wp.array([1.0 / r.full_scale for r in readers], dtype=wp.float32, device=dev)
-        normalise = getattr(parameter_kernels, raw[1])
     dev_out = wp.empty(size, dtype=wp.float32, device=dev) if cuda else None
     sums_raw = wp.empty(3 * chunk_frames * batch * height, dtype=wp.float64, device=dev)
     sums_corr = wp.empty_like(sums_raw)
@@ -187,8 +185,8 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
             out = out_ring[slot]
             if raw:
                 wp.copy(dev_counts, buf, count=count)
-                wp.launch(normalise, count, inputs=[dev_counts, height * width, batch, inv_scales], outputs=[dev_in],
-                          device=dev)
+                wp.launch(parameter_kernels.normalise_counts, count,
+                          inputs=[dev_counts, height * width, batch, inv_scales], outputs=[dev_in], device=dev)
                 frames, corrected = dev_in[:count], dev_out[:count]
             elif cuda:
                 wp.copy(dev_in, buf, count=count)

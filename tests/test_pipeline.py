@@ -106,3 +106,17 @@ def test_writer_error_stops_the_run_without_a_partial_file(tmp_path, monkeypatch
                           writer_threads=2)
     names = no_partial_files(out)
     assert "frame_000010.exr" not in names and "parameters.exr" not in names
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_counts_normalised_on_the_device(device, rng, dtype):
+    from nuc_warp.kernels import parameters
+
+    counts = rng.integers(0, np.iinfo(dtype).max, 2 * 3 * 5 * 7).astype(dtype)
+    inv = np.array([1 / 255.0, 1 / 1023.0], np.float32)
+    out = wp.empty(counts.size, dtype=wp.float32, device=device)
+    wp.launch(parameters.normalise_counts, counts.size,
+              inputs=[wp.array(counts, device=device), 5 * 7, 2, wp.array(inv, device=device)], outputs=[out],
+              device=device)
+    expected = counts.reshape(3, 2, 35).astype(np.float32) * inv[None, :, None]
+    np.testing.assert_array_equal(out.numpy().reshape(3, 2, 35), expected)
