@@ -75,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--units", choices=["counts", "normalized"], default="counts",
                    help="output units (default: counts)")
     c.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    c.add_argument("--writer-threads", type=int, help="EXR encoder threads (default: the CPU count, >= 2)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_input_options(c)
 
@@ -156,7 +157,7 @@ def _run_correct(args) -> int:
     summary = correct_sequences(readers, args.output, method=args.method, device=args.device, method_params=params,
                                 chunk_frames=args.chunk, pixel_type=args.pixel_type, compression=args.compression,
                                 allow_lossy=args.allow_lossy, units=args.units, overwrite=args.overwrite,
-                                progress=not args.quiet)
+                                progress=not args.quiet, writer_threads=args.writer_threads)
     for line in summary.lines():
         print(line)
     return 0

@@ -119,8 +119,9 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
             of an input.
         method: estimator name; ``method_params`` its keyword parameters.
         device: Warp device (default: CUDA when present, else CPU).
-        chunk_frames: frames read, copied and corrected per chunk (memory is
-            bounded by chunk_frames * B * H * W * 12 bytes).
+        chunk_frames: frames read, copied and corrected per chunk; memory is
+            bounded by the pipeline's rings (8 buffers of one chunk of the
+            batch, each capped at 128 MB), not by the sequence length.
         pixel_type, compression, allow_lossy: EXR encoding.
         units: ``counts`` (corrected * full scale) or ``normalized``.
         overwrite: replace existing outputs.
@@ -139,6 +140,10 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     if units not in UNITS:
         raise InputError(f"units must be one of {UNITS}, got '{units}'")
     compression = check_compression(compression, allow_lossy)
+    if chunk_frames < 1:
+        raise InputError(f"chunk size must be >= 1 frame, got {chunk_frames}")
+    if writer_threads is not None and writer_threads < 1:
+        raise InputError(f"writer threads must be >= 1, got {writer_threads}")
     device = wp.get_device(device or default_device())
     method_params = dict(method_params or {})
     folders = output_folders(readers, outdir)
@@ -163,8 +168,6 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     for r in readers:
         r.validate()
 
-    if chunk_frames < 1:
-        raise InputError(f"chunk size must be >= 1 frame, got {chunk_frames}")
     groups = {}
     for k, r in enumerate(readers):
         groups.setdefault(r.shape, []).append(k)
@@ -172,8 +175,6 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     estimators = {shape: make_estimator(method, len(members), shape[1], shape[2], device, **method_params)
                   for shape, members in groups.items()}
 
-    if writer_threads is not None and writer_threads < 1:
-        raise InputError(f"writer threads must be >= 1, got {writer_threads}")
     summary = CorrectionSummary(method, str(device))
     bar = _progress(sum(r.num_frames for r in readers), progress)
     pool = ThreadPoolExecutor(writer_threads or max(2, os.cpu_count() or 1), thread_name_prefix="nuc-warp-writer")

@@ -112,7 +112,7 @@ def run_model(reader, *, methods=METHODS, estimator: str = "centered", centre: s
         for m, est in estimators.items():
             corrected = est.process(frames)
             rough[m].extend(roughness(corrected, height, width))
-            figure[m] = corrected.numpy()[-height * width:].reshape(height, width)
+            figure[m] = corrected[corrected.shape[0] - height * width:].numpy().reshape(height, width)
         _tick(bar, host.shape[0])
     for est in estimators.values():
         est.finish()
