@@ -30,15 +30,16 @@ def assert_rel(actual, expected, rtol=RTOL):
     assert err <= rtol, f"relative error {err:.3g} > {rtol}"
 
 
-@pytest.mark.parametrize("window,neighbourhood,adaptive", [(3, "box", False), (3, "cross", False),
-                                                           (3, "box", True), (3, "cross", True),
-                                                           (5, "box", False), (5, "cross", True)])
-@pytest.mark.parametrize("kernel", ["image", "3x3", "3x3_x4", "3x3_strip", "pixels"])
+WINDOWS = [(3, "box", False), (3, "cross", False), (3, "box", True), (3, "cross", True), (5, "box", False),
+           (5, "cross", True)]
+KERNELS = ["image", "3x3", "3x3_x4", "3x3_strip", "pixels"]  # all but "pixels" serve 3x3 windows only
+CASES = [(k, *win) for k in KERNELS for win in WINDOWS if k == "pixels" or win[0] == 3]
+
+
+@pytest.mark.parametrize("kernel,window,neighbourhood,adaptive", CASES)
 def test_lms_kernel_matches_numpy(device, rng, kernel, window, neighbourhood, adaptive):
     if kernel == "image" and not wp.get_device(device).is_cpu:
         pytest.skip("the per-image kernel is the CPU path")
-    if kernel != "pixels" and window != 3:
-        pytest.skip("3x3 kernels")
     n, b, h, w = 6, 3, 11, 17  # odd sizes: every edge and corner case
     frames = rng.uniform(0.1, 0.9, (n, b, h, w)).astype(np.float32)
     est = LMSEstimator(b, h, w, device, step=0.2, window=window, neighbourhood=neighbourhood, adaptive=adaptive)
