@@ -1,9 +1,8 @@
 """Separable spatial low-pass filters (box or Gaussian) over stacked images.
 
-A (2r+1)-tap filter along rows (``filter_rows``) then along columns
-(``filter_along`` with the row stride, fused into the consumer kernel, e.g.
-``update_rls``): 2(2r+1) reads per pixel
-instead of (2r+1)^2. At the borders the weights are renormalised over the
+A (2r+1)-tap filter along rows then along columns (``filter_along`` with
+stride 1, then with the row stride), each pass fused into a kernel of the
+consumer (kernels/rls.py): 2(2r+1) reads per pixel instead of (2r+1)^2. At the borders the weights are renormalised over the
 taps inside the image; since the inside region is a rectangle, this equals the
 2D filter renormalised over the inside pixels.
 """
@@ -36,19 +35,27 @@ def filter_along(
     return total / norm
 
 
-@wp.kernel
-def filter_rows(
-    src: wp.array(dtype=wp.float32),
-    src_offset: int,
-    height: int,
-    width: int,
+@wp.func
+def filter_corrected_along_row(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    gain: wp.array(dtype=wp.float32),
+    offset: wp.array(dtype=wp.float32),
+    center: int,
+    position: int,
+    length: int,
     weights: wp.array(dtype=wp.float32),
     radius: int,
-    dst: wp.array(dtype=wp.float32),
-):
-    """dst = src filtered along each row; src float32 flat, its images*H*W
-    values from ``src_offset``; dst float32 (images*H*W,); weights float32
-    (2*radius+1,)."""
-    p = wp.tid()
-    j = p % width
-    dst[p] = filter_along(src, src_offset + p, j, width, 1, weights, radius)
+) -> float:
+    """``filter_along`` a row of the corrected frame x = g*y + o, computed on
+    the fly from the raw frame and the state (no x written and read back)."""
+    lo = wp.max(-radius, -position)
+    hi = wp.min(radius, length - 1 - position)
+    total = float(0.0)
+    norm = float(0.0)
+    for t in range(lo, hi + 1):
+        w = weights[t + radius]
+        n = center + t
+        total += w * (gain[n] * frames[frame_offset + n] + offset[n])
+        norm += w
+    return total / norm

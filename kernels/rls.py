@@ -1,7 +1,9 @@
 """RLS NUC step (Torres, San Martin, Torres; CIARP 2005/2006), per pixel.
 
 A 2-tap RLS on theta = [g, o] with regressor phi = [y, 1] and desired value d,
-the spatially low-pass filtered corrected frame (kernels/filters.py):
+the spatially low-pass filtered corrected frame (kernels/filters.py; on CUDA
+two launches per frame: ``correct_and_filter_rows``, then ``update_rls`` with
+the column pass fused):
 
     Pphi = P phi,   den = lambda + phi' P phi,   k = Pphi / den
     e = d - theta' phi,   theta <- theta + k e,   P <- (P - k phi' P) / lambda
@@ -11,7 +13,31 @@ P is symmetric; it is stored as 3 floats per pixel (p11, p12, p22).
 
 import warp as wp
 
+from .filters import filter_along, filter_corrected_along_row
+
 wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def correct_and_filter_rows(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    gain: wp.array(dtype=wp.float32),
+    offset: wp.array(dtype=wp.float32),
+    height: int,
+    width: int,
+    weights: wp.array(dtype=wp.float32),
+    radius: int,
+    corrected: wp.array(dtype=wp.float32),
+    desired_rows: wp.array(dtype=wp.float32),
+):
+    """First half of an RLS step; launch over B*H*W. Writes the corrected
+    frame x = g*y + o (state before the step) at the frames' position, and x
+    filtered along rows into ``desired_rows`` float32 (B*H*W,)."""
+    p = wp.tid()
+    corrected[frame_offset + p] = gain[p] * frames[frame_offset + p] + offset[p]
+    desired_rows[p] = filter_corrected_along_row(frames, frame_offset, gain, offset, p, p % width, width, weights,
+                                                 radius)
 
 
 @wp.kernel
@@ -46,17 +72,8 @@ def update_rls(
             updated in place (a pixel's update reads only its own state).
     """
     p = wp.tid()
-    i = (p / width) % height
     # column pass of the separable low-pass filter
-    lo = wp.max(-radius, -i)
-    hi = wp.min(radius, height - 1 - i)
-    total = float(0.0)
-    norm = float(0.0)
-    for t in range(lo, hi + 1):
-        w = weights[t + radius]
-        total += w * desired_rows[p + t * width]
-        norm += w
-    d = total / norm
+    d = filter_along(desired_rows, p, (p / width) % height, height, width, weights, radius)
 
     y = frames[frame_offset + p]
     g = gain[p]

@@ -7,8 +7,6 @@ import warp as wp
 
 from .errors import InputError
 from .estimator import Estimator
-from .kernels import filters as filter_kernels
-from .kernels import parameters as parameter_kernels
 from .kernels import rls as rls_kernels
 
 FILTERS = ("box", "gaussian")
@@ -92,10 +90,9 @@ class RLSEstimator(Estimator):
                               self.p_min, self.p_max, self._scratch, self._rows],
                       outputs=[corrected, self.gain, self.offset, self.p11, self.p12, self.p22], device=dev)
             return
-        wp.launch(parameter_kernels.apply_correction, n, inputs=[frames, frame_offset, self.gain, self.offset],
-                  outputs=[corrected], device=dev)
-        wp.launch(filter_kernels.filter_rows, n, inputs=[corrected, frame_offset, self.height, self.width,
-                                                         self.taps, r], outputs=[self._rows], device=dev)
+        wp.launch(rls_kernels.correct_and_filter_rows, n,
+                  inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, self.taps, r],
+                  outputs=[corrected, self._rows], device=dev)
         wp.launch(rls_kernels.update_rls, n,
                   inputs=[frames, frame_offset, self._rows, self.height, self.width, self.taps, r,
                           self.forgetting, self.p_min, self.p_max],
