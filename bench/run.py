@@ -331,7 +331,10 @@ def run(device: str, cases: list, sizes: list, quick: bool) -> dict:
             case = CASES[name](device, batch, height, width, rng)
             pixels = batch * height * width
             t_warp = best_time(case.warp_step, repeats, inner, sync) / case.frames_per_call
-            t_numpy = best_time(case.numpy_step, repeats, max(1, inner // 4))
+            t0 = time.perf_counter()
+            case.numpy_step()
+            slow = time.perf_counter() - t0 > 0.2  # e.g. linalg over millions of matrices
+            t_numpy = best_time(case.numpy_step, 2 if slow else repeats, 1 if slow else max(1, inner // 4))
             row = {"case": name, "shape": [batch, height, width], "warp_ms": t_warp * 1e3,
                    "numpy_ms": t_numpy * 1e3, "speedup_vs_numpy": t_numpy / t_warp,
                    "mpix_frames_per_s": pixels / t_warp / 1e6, "bytes_per_pixel": case.bytes_per_pixel,
