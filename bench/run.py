@@ -106,21 +106,13 @@ class LMSCase(Case):
 
 class LMSOnePixelCase(LMSCase):
     """LMS with one pixel per thread (update_lms_3x3), to compare on CUDA
-    with the default strips of 32 pixels per thread."""
+    with the default 4 pixels per thread (update_lms_3x3_x4)."""
 
     name = "lms_px1"
-    pixels_per_thread = 1
 
     def __init__(self, device, batch, height, width, rng):
         super().__init__(device, batch, height, width, rng)
-        self.est.pixels_per_thread = self.pixels_per_thread
-
-
-class LMSFourPixelCase(LMSOnePixelCase):
-    """LMS with 4 pixels of a row per thread (update_lms_3x3_x4)."""
-
-    name = "lms_px4"
-    pixels_per_thread = 4
+        self.est.pixels_per_thread = 1
 
 
 class RLSCase(Case):
@@ -245,8 +237,7 @@ class FitCase(Case):
         return phi, ev, np.abs(ev).max(axis=1), np.linalg.det(phi), q[:, 0, 1] / q[:, 1, 1]
 
 
-CASES = {c.name: c for c in (LMSCase, LMSOnePixelCase, LMSFourPixelCase, RLSCase, BlockStatsCase,
-                             CorrelationCase, FitCase)}
+CASES = {c.name: c for c in (LMSCase, LMSOnePixelCase, RLSCase, BlockStatsCase, CorrelationCase, FitCase)}
 
 
 def end_to_end(device: str, sequences: int, frames: int, height: int, width: int, writer_threads=None) -> dict:

@@ -19,9 +19,8 @@ Three kernels compute the same step (tests hold each to NumPy):
 
 * ``update_lms_pixels``: one thread per pixel, any radius.
 * ``update_lms_3x3``: one thread per pixel, radius 1 unrolled, coalesced flat
-  indexing; ``update_lms_3x3_x4`` the same for 4 pixels of a row per thread,
-  ``update_lms_3x3_strip`` for a 4 x 8 strip per thread sliding down the rows:
-  the CUDA paths (``LMSEstimator.pixels_per_thread`` 1, 4 or 32).
+  indexing; ``update_lms_3x3_x4`` the same for 4 pixels of a row per thread:
+  the CUDA paths (``LMSEstimator.pixels_per_thread`` 1 or 4).
 * ``update_lms_image``: one thread per image running vectorisable C++ row
   loops (a ``wp.func_native`` snippet), radius 1, for Warp's CPU backend,
   which runs a launch as one serial loop. Column sums of 3 rows are formed
@@ -274,131 +273,6 @@ def update_lms_3x3_x4(
             gain_out[p] = gain_in[p] - eta * err * y
             offset_out[p] = offset_in[p] - eta * err
             corrected[f + p] = x
-
-
-TILE_ROWS = 8  # rows per thread of update_lms_3x3_strip
-
-
-@wp.func
-def corrected_row6(
-    frames: wp.array(dtype=wp.float32),
-    f: int,
-    gain: wp.array(dtype=wp.float32),
-    offset: wp.array(dtype=wp.float32),
-    row: int,
-    j0: int,
-    width: int,
-):
-    """(x, y): x = g*y + o and y at columns j0-1 .. j0+4 of the row starting
-    at flat index ``row`` (columns clamped into the image)."""
-    x = vec6()
-    y = vec6()
-    for c in range(6):
-        n = row + wp.clamp(j0 - 1 + c, 0, width - 1)
-        yn = frames[f + n]
-        y[c] = yn
-        x[c] = gain[n] * yn + offset[n]
-    return x, y
-
-
-@wp.kernel
-def update_lms_3x3_strip(
-    frames: wp.array(dtype=wp.float32),
-    frame_offset: int,
-    gain_in: wp.array(dtype=wp.float32),
-    offset_in: wp.array(dtype=wp.float32),
-    height: int,
-    width: int,
-    cross: int,
-    step: float,
-    adaptive: int,
-    gain_out: wp.array(dtype=wp.float32),
-    offset_out: wp.array(dtype=wp.float32),
-    corrected: wp.array(dtype=wp.float32),
-):
-    """``update_lms_3x3`` for a strip of 4 columns x TILE_ROWS rows per thread,
-    sliding down the rows with the three rows' corrections kept in registers:
-    each row of 6 columns is loaded and corrected once per strip instead of
-    three times. Launch over B * ceil(H/TILE_ROWS) * ceil(W/4)."""
-    t = wp.tid()
-    quads = (width + 3) / 4
-    strips = (height + TILE_ROWS - 1) / TILE_ROWS
-    per_image = quads * strips
-    image = t / per_image
-    rest = t - image * per_image
-    s = rest / quads
-    j0 = (rest - s * quads) * 4
-    i0 = s * TILE_ROWS
-    f = frame_offset
-    base = image * height * width
-    wc = vec6()
-    for c in range(6):
-        jj = j0 - 1 + c
-        if jj >= 0 and jj < width:
-            wc[c] = 1.0
-    x_up = vec6()
-    y_up = vec6()
-    x_mid = vec6()
-    y_mid = vec6()
-    x_dn = vec6()
-    y_dn = vec6()
-    w_up = float(0.0)
-    if i0 > 0:
-        w_up = 1.0
-        x_up, y_up = corrected_row6(frames, f, gain_in, offset_in, base + (i0 - 1) * width, j0, width)
-    x_mid, y_mid = corrected_row6(frames, f, gain_in, offset_in, base + i0 * width, j0, width)
-    for k in range(TILE_ROWS):
-        i = i0 + k
-        if i < height:
-            w_dn = float(0.0)
-            if i + 1 < height:
-                w_dn = 1.0
-                x_dn, y_dn = corrected_row6(frames, f, gain_in, offset_in, base + (i + 1) * width, j0, width)
-            rows_in = w_up + 1.0 + w_dn
-            for q in range(4):
-                j = j0 + q
-                if j < width:
-                    total = float(0.0)
-                    count = float(0.0)
-                    sum_y = float(0.0)
-                    sum_yy = float(0.0)
-                    for c in range(3):
-                        w = wc[q + c]
-                        col = w_up * x_up[q + c] + x_mid[q + c] + w_dn * x_dn[q + c]
-                        ycol = w_up * y_up[q + c] + y_mid[q + c] + w_dn * y_dn[q + c]
-                        yycol = (w_up * y_up[q + c] * y_up[q + c] + y_mid[q + c] * y_mid[q + c]
-                                 + w_dn * y_dn[q + c] * y_dn[q + c])
-                        if cross == 0:
-                            total += w * col
-                            count += w * rows_in
-                            sum_y += w * ycol
-                            sum_yy += w * yycol
-                        elif c == 1:
-                            total += col - x_mid[q + 1]
-                            count += rows_in - 1.0
-                            sum_y += ycol
-                            sum_yy += yycol
-                        else:
-                            total += w * x_mid[q + c]
-                            count += w
-                            sum_y += w * y_mid[q + c]
-                            sum_yy += w * y_mid[q + c] * y_mid[q + c]
-                    n_var = count
-                    if cross != 0:
-                        n_var = count + 1.0
-                    eta = adapted_step(step, adaptive, sum_y, sum_yy, n_var)
-                    p = base + i * width + j
-                    x = x_mid[q + 1]
-                    y = y_mid[q + 1]
-                    err = x - total / count
-                    gain_out[p] = gain_in[p] - eta * err * y
-                    offset_out[p] = offset_in[p] - eta * err
-                    corrected[f + p] = x
-            x_up = x_mid
-            y_up = y_mid
-            x_mid = x_dn
-            y_mid = y_dn
-            w_up = 1.0
 
 
 # One image per call: the row loops below are plain C++ that clang

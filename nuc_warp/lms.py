@@ -57,9 +57,10 @@ class LMSEstimator(Estimator):
         self._scratch = wp.empty(4 * batch * width if self.use_image_kernel else 1, dtype=wp.float32,
                                  device=self.device)
         self.use_3x3_kernel = True  # elsewhere, a 3x3 window runs the unrolled per-pixel kernel
-        # CUDA kernel variant: 1, 4 or 32 pixels per thread (update_lms_3x3,
-        # update_lms_3x3_x4, update_lms_3x3_strip); bench/ compares them: on an
-        # H100 at (16, 512, 640), 4 ran at 42 % of copy, 1 at 37 %, 32 at 8 %
+        # CUDA kernel variant: 1 or 4 pixels per thread (update_lms_3x3 or
+        # update_lms_3x3_x4); on an H100 at (16, 512, 640) 4 ran at 42 % of the
+        # copy bandwidth and 1 at 37 % (bench/ case lms_px1). A 4x8 strip per
+        # thread sliding down the rows was tried and ran at 8 % (removed).
         self.pixels_per_thread = 4
 
     @property
@@ -82,11 +83,7 @@ class LMSEstimator(Estimator):
         elif self.window == 3 and self.use_3x3_kernel:
             inputs = [frames, frame_offset, self.gain, self.offset, self.height, self.width, cross, self.step_size,
                       int(self.adaptive)]
-            if self.pixels_per_thread == 32:
-                strips = (self.height + lms_kernels.TILE_ROWS - 1) // lms_kernels.TILE_ROWS
-                wp.launch(lms_kernels.update_lms_3x3_strip, self.batch * strips * ((self.width + 3) // 4),
-                          inputs=inputs, outputs=outputs, device=self.device)
-            elif self.pixels_per_thread == 4:
+            if self.pixels_per_thread == 4:
                 wp.launch(lms_kernels.update_lms_3x3_x4, self.batch * self.height * ((self.width + 3) // 4),
                           inputs=inputs, outputs=outputs, device=self.device)
             else:

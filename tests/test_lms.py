@@ -32,7 +32,7 @@ def assert_rel(actual, expected, rtol=RTOL):
 
 WINDOWS = [(3, "box", False), (3, "cross", False), (3, "box", True), (3, "cross", True), (5, "box", False),
            (5, "cross", True)]
-KERNELS = ["image", "3x3", "3x3_x4", "3x3_strip", "pixels"]  # all but "pixels" serve 3x3 windows only
+KERNELS = ["image", "3x3", "3x3_x4", "pixels"]  # all but "pixels" serve 3x3 windows only
 CASES = [(k, *win) for k in KERNELS for win in WINDOWS if k == "pixels" or win[0] == 3]
 
 
@@ -45,7 +45,7 @@ def test_lms_kernel_matches_numpy(device, rng, kernel, window, neighbourhood, ad
     est = LMSEstimator(b, h, w, device, step=0.2, window=window, neighbourhood=neighbourhood, adaptive=adaptive)
     est.use_image_kernel = kernel == "image"
     est.use_3x3_kernel = kernel.startswith("3x3")
-    est.pixels_per_thread = {"3x3_x4": 4, "3x3_strip": 32}.get(kernel, 1)
+    est.pixels_per_thread = 4 if kernel == "3x3_x4" else 1
     corrected = est.process(to_device_frames(frames, device)).numpy().reshape(n, b, h, w)
     g_ref, o_ref, x_ref = run_reference(frames, 0.2, window // 2, neighbourhood == "cross", adaptive)
     assert_rel(corrected, x_ref)
