@@ -165,7 +165,7 @@ def _run_correct(args) -> int:
 
 def _run_model(args) -> int:
     from .io import open_sequence
-    from .report import run_model, write_report
+    from .report import markdown, report_targets, run_model, write_report
     from .sample import sample_reader
 
     if args.input:
@@ -182,12 +182,11 @@ def _run_model(args) -> int:
         with np.load(args.truth) as z:
             scene = z["scene"]
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    report_targets(args.output, methods, args.overwrite)  # refuse before the run, not after it
     params = {"lms": {"step": args.lr}, "rls": {"forgetting": args.forgetting}, "statistical": {"block": args.block}}
     report = run_model(reader, methods=methods, estimator=args.estimator, centre=args.centre, device=args.device,
                        sample_every=args.sample_every, method_params=params, scene=scene, chunk_frames=args.chunk,
                        progress=not args.quiet)
-    from .report import markdown
-
     write_report(report, args.output, overwrite=args.overwrite)
     print(markdown({k: v for k, v in report.items() if not k.startswith("_")}))
     print(f"wrote {args.output}/report.md, report.json, model_<method>.exr, figure_corrected.png, roughness.png")

@@ -201,17 +201,23 @@ def _method_report(method, est, fit, sums, evaluated, n_pix, full_scale, rough):
     }
 
 
+def report_targets(outdir: str, methods, overwrite: bool = False) -> list:
+    """The paths ``write_report`` writes; existing ones are an error unless
+    ``overwrite`` (check before running the model)."""
+    names = ["report.json", "report.md", "figure_corrected.png", "roughness.png"] + [f"model_{m}.exr" for m in methods]
+    targets = [os.path.join(outdir, n) for n in names]
+    existing = [t for t in targets if os.path.exists(t)]
+    if existing and not overwrite:
+        raise InputError(f"{existing[0]} exists already: pass --overwrite to replace it")
+    return targets
+
+
 def write_report(report: dict, outdir: str, overwrite: bool = False) -> list:
     """Write report.json, report.md, model_<method>.exr maps and PNG figures.
 
     Returns the paths written.
     """
-    names = ["report.json", "report.md", "figure_corrected.png", "roughness.png"] + \
-        [f"model_{m}.exr" for m in report["methods"]]
-    targets = [os.path.join(outdir, n) for n in names]
-    existing = [t for t in targets if os.path.exists(t)]
-    if existing and not overwrite:
-        raise InputError(f"{existing[0]} exists already: pass --overwrite to replace it")
+    targets = report_targets(outdir, report["methods"], overwrite)
     os.makedirs(outdir, exist_ok=True)
     public = {k: v for k, v in report.items() if not k.startswith("_")}
     _atomic_text(targets[0], json.dumps(public, indent=2) + "\n")

@@ -171,3 +171,6 @@ def test_model_cli_report(tmp_path):
         assert r["mse"]["generalized"] > 0 and 0 < r["nmse"]["generalized"] < 10
     assert report["methods"]["statistical"]["samples"] == 6
     assert "| lms |" in open(tmp_path / "rep" / "report.md").read()
+    again = subprocess.run([sys.executable, "-m", "nuc_warp", "model", "sim.npy", "-o", "rep", "--quiet"],
+                           cwd=tmp_path, capture_output=True, text=True)
+    assert again.returncode == 2 and "exists already" in again.stderr
