@@ -9,7 +9,6 @@ targets.
 
 from __future__ import annotations
 
-import logging
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -21,13 +20,10 @@ import warp as wp
 from . import __version__
 from .errors import InputError
 from .exr import FrameWriter, check_compression, write_exr
-from .io import FrameReader
 from .lms import LMSEstimator
 from .pipeline import run_chunks
 from .rls import RLSEstimator
 from .statistical import StatisticalEstimator
-
-log = logging.getLogger(__name__)
 
 ESTIMATORS = {"lms": LMSEstimator, "rls": RLSEstimator, "statistical": StatisticalEstimator}
 UNITS = ("counts", "normalized")

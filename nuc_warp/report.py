@@ -242,7 +242,7 @@ def write_report(report: dict, outdir: str, overwrite: bool = False) -> list:
 def markdown(report: dict) -> str:
     """The report as Markdown, in the structure of the paper's Table 1."""
     est = report["estimator"] + ("" if report["estimator"] == "raw" else f" ({report['centre']} mean)")
-    lines = [f"# nuc-warp model report", "",
+    lines = ["# nuc-warp model report", "",
              f"Source `{os.path.basename(report['source'])}`: {report['frames']} frames of "
              f"{report['height']}x{report['width']}; correlations: {est}; device {report['device']}; "
              f"T(n) from the {report['irradiance']}.", "",

@@ -1,6 +1,5 @@
 """Readers: every format, raw headers, streaming memory bound, bad input."""
 
-import os
 import tracemalloc
 
 import numpy as np
