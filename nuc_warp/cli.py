@@ -31,6 +31,14 @@ def _add_input_options(p):
     p.add_argument("--full-scale", type=float, help="counts per normalised unit (overrides --bits)")
 
 
+def _open_input(args, path):
+    """open_sequence with the input options of ``_add_input_options``."""
+    from .io import open_sequence
+
+    return open_sequence(path, shape=args.shape, dtype=args.dtype, header_bytes=args.header_bytes,
+                         frame_header_bytes=args.frame_header_bytes, bits=args.bits, full_scale=args.full_scale)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nuc-warp", description="Scene-based nonuniformity correction of IR sequences with Warp.")
     parser.add_argument("--version", action="version", version=f"nuc-warp {__version__}")
@@ -128,11 +136,9 @@ def method_parameters(args) -> dict:
                 "filter": args.filter, "sigma": args.sigma}
     noise_var = args.noise_var
     if args.noise_var_from:
-        from .io import open_sequence
         from .statistical import temporal_noise_variance
 
-        flat = open_sequence(args.noise_var_from, shape=args.shape, dtype=args.dtype, header_bytes=args.header_bytes,
-                             frame_header_bytes=args.frame_header_bytes, bits=args.bits, full_scale=args.full_scale)
+        flat = _open_input(args, args.noise_var_from)
         noise_var = temporal_noise_variance(flat)
         print(f"read-noise variance from {args.noise_var_from}: {noise_var:.4g} (normalised units^2)",
               file=sys.stderr)
@@ -142,13 +148,10 @@ def method_parameters(args) -> dict:
 
 def _run_correct(args) -> int:
     from .correct import correct_sequences
-    from .io import open_sequence
     from .sample import sample_reader
 
     if args.inputs:
-        readers = [open_sequence(p, shape=args.shape, dtype=args.dtype, header_bytes=args.header_bytes,
-                                 frame_header_bytes=args.frame_header_bytes, bits=args.bits,
-                                 full_scale=args.full_scale) for p in args.inputs]
+        readers = [_open_input(args, p) for p in args.inputs]
     else:
         readers = [sample_reader()]
         print(f"no INPUT: correcting the bundled sample ({readers[0].name}, {readers[0].num_frames} frames)",
@@ -164,14 +167,11 @@ def _run_correct(args) -> int:
 
 
 def _run_model(args) -> int:
-    from .io import open_sequence
     from .report import markdown, report_targets, run_model, write_report
     from .sample import sample_reader
 
     if args.input:
-        reader = open_sequence(args.input, shape=args.shape, dtype=args.dtype, header_bytes=args.header_bytes,
-                               frame_header_bytes=args.frame_header_bytes, bits=args.bits,
-                               full_scale=args.full_scale)
+        reader = _open_input(args, args.input)
     else:
         reader = sample_reader()
         print(f"no INPUT: modelling the bundled sample ({reader.name}, {reader.num_frames} frames)", file=sys.stderr)

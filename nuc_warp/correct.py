@@ -172,7 +172,7 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
                   for shape, members in groups.items()}
 
     summary = CorrectionSummary(method, str(device))
-    bar = _progress(sum(r.num_frames for r in readers), progress)
+    bar = progress_bar(sum(r.num_frames for r in readers), progress)
     pool = ThreadPoolExecutor(writer_threads or max(2, os.cpu_count() or 1), thread_name_prefix="nuc-warp-writer")
     start = time.perf_counter()
     try:
@@ -232,9 +232,10 @@ def _correct_group(readers, writers, estimator, chunk_frames, units, summary, ba
     summary.sequences.extend(infos)
 
 
-def _progress(total: int, enabled: bool):
+def progress_bar(total: int, enabled: bool, desc: str | None = None):
+    """A tqdm bar counting frames (shows frames/s), or None when disabled."""
     if not enabled:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="frame", dynamic_ncols=True)
+    return tqdm(total=total, unit="frame", desc=desc, dynamic_ncols=True)

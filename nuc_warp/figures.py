@@ -3,6 +3,8 @@ for the roughness plot when installed: ``pip install "nuc-warp[plot]"``)."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 # distinct colours (RGB 0-255) for the curves of the fallback plot
@@ -21,8 +23,6 @@ def _write_png(path: str, rgb: np.ndarray) -> None:
     if out is None or not out.open(tmp, spec) or not out.write_image(rgb):
         raise OSError(f"{path}: cannot write PNG ({oiio.geterror()})")
     out.close()
-    import os
-
     os.replace(tmp, path)
 
 

@@ -28,24 +28,6 @@ def window_sum(image: np.ndarray, radius: int, cross: bool = False) -> tuple:
     return total, count
 
 
-def box_sum(image: np.ndarray, radius: int) -> tuple:
-    """Separable box sum of ``image`` (B, H, W) over (2r+1)^2 windows clipped to
-    the image, and the count of pixels inside (cumulative sums)."""
-    def along(a, axis):
-        n = a.shape[axis]
-        c = np.cumsum(a, axis=axis, dtype=np.float64)
-        c = np.concatenate([np.zeros_like(np.take(c, [0], axis=axis)), c], axis=axis)
-        hi = np.minimum(np.arange(n) + radius + 1, n)
-        lo = np.maximum(np.arange(n) - radius, 0)
-        return np.take(c, hi, axis=axis) - np.take(c, lo, axis=axis)
-
-    total = along(along(image, 2), 1)
-    h, w = image.shape[1:]
-    ones = np.ones((1, h, w))
-    count = along(along(ones, 2), 1)
-    return total.astype(image.dtype), count.astype(image.dtype)
-
-
 def lms_step(y, gain, offset, step, radius=1, cross=False, adaptive=False):
     """One LMS step (kernels/lms.py). Returns (gain', offset', corrected)."""
     x = gain * y + offset

@@ -29,7 +29,7 @@ import numpy as np
 import warp as wp
 
 from . import __version__
-from .correct import default_device, make_estimator
+from .correct import default_device, make_estimator, progress_bar
 from .errors import InputError
 from .estimator import to_device_frames
 from .exr import write_exr
@@ -104,7 +104,7 @@ def run_model(reader, *, methods=METHODS, estimator: str = "centered", centre: s
     t0 = time.perf_counter()
     rough = {"raw": [], **{m: [] for m in methods}}
     figure = {}
-    bar = _progress(2 * num_frames, progress)
+    bar = progress_bar(2 * num_frames, progress, "model (fit + validate)")
     for start, host in reader.chunks(chunk_frames):
         frames = to_device_frames(host, device)
         rough["raw"].extend(roughness(frames, height, width))
@@ -282,14 +282,6 @@ def _atomic_text(path, text):
     with open(tmp, "w") as f:
         f.write(text)
     os.replace(tmp, path)
-
-
-def _progress(total, enabled):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="frame", desc="model (fit + validate)", dynamic_ncols=True)
 
 
 def _tick(bar, n):
