@@ -104,15 +104,23 @@ class LMSCase(Case):
         return g - 0.05 * err * y, o - 0.05 * err, x
 
 
-class LMSOnePixelCase(LMSCase):
-    """LMS with one pixel per thread (update_lms_3x3), to compare on CUDA
-    with the default 4 pixels per thread (update_lms_3x3_x4)."""
+class LMSQuadsCase(LMSCase):
+    """LMS with the previous CUDA kernel, 4 pixels of a row per thread with
+    32-bit loads (update_lms_3x3_x4): the baseline of the "strips" kernel."""
 
-    name = "lms_px1"
+    name = "lms_x4"
+    kernel = "3x3_x4"
 
     def __init__(self, device, batch, height, width, rng):
         super().__init__(device, batch, height, width, rng)
-        self.est.pixels_per_thread = 1
+        self.est.kernel = self.kernel
+
+
+class LMSOnePixelCase(LMSQuadsCase):
+    """LMS with one pixel per thread (update_lms_3x3)."""
+
+    name = "lms_px1"
+    kernel = "3x3"
 
 
 class RLSCase(Case):
@@ -136,6 +144,44 @@ class RLSCase(Case):
 
     def numpy_step(self):
         rls_step(self.y, self.state, self.taps, np.float32(0.995), 1e-9, 1e4)
+
+    def torch_step(self):
+        import torch
+        import torch.nn.functional as F
+
+        if not hasattr(self, "_torch"):
+            dev = torch.device(str(self.device))
+            self._torch = [torch.from_numpy(a).to(dev) for a in (self.y, *self.state)]
+            taps = torch.from_numpy(self.taps).to(dev)
+            self._kernel = (taps[:, None] * taps[None, :])[None, None]
+            ones = torch.ones_like(self._torch[0][:1, None])
+            self._norm = F.conv2d(ones, self._kernel, padding=len(self.taps) // 2)[:, 0]
+        y, g, o, p11, p12, p22 = self._torch
+        lam = 0.995
+        x = g * y + o
+        d = F.conv2d(x[:, None], self._kernel, padding=len(self.taps) // 2)[:, 0] / self._norm
+        q1 = p11 * y + p12
+        q2 = p12 * y + p22
+        den = torch.clamp(lam + y * q1 + q2, min=1e-12)
+        e = d - x
+        g2, o2 = g + q1 / den * e, o + q2 / den * e
+        n11 = torch.clamp((p11 - q1 * q1 / den) / lam, 1e-9, 1e4)
+        n22 = torch.clamp((p22 - q2 * q2 / den) / lam, 1e-9, 1e4)
+        bound = torch.sqrt(n11 * n22) * 0.999999
+        n12 = torch.maximum(torch.minimum((p12 - q1 * q2 / den) / lam, bound), -bound)
+        return g2, o2, n11, n12, n22, x
+
+
+class RLSRowsCase(RLSCase):
+    """RLS with the two-launch CUDA step (correct_and_filter_rows, update_rls;
+    68 bytes/pixel move: the row-filtered frame is written and read back and
+    y, g, o are read twice): the baseline of the one-launch "strips" kernel."""
+
+    name = "rls_rows"
+
+    def __init__(self, device, batch, height, width, rng):
+        super().__init__(device, batch, height, width, rng)
+        self.est.kernel = "rows"
 
 
 class BlockStatsCase(Case):
@@ -169,6 +215,32 @@ class BlockStatsCase(Case):
         m2 += delta * (d - mean)
         self.np_state[5] = count + 1.0
         return g * self.y + o
+
+    def torch_step(self):
+        import torch
+
+        if not hasattr(self, "_torch"):
+            dev = torch.device(str(self.device))
+            self._torch = [torch.from_numpy(a).to(dev) for a in (self.y, *self.np_state[:5])]
+            self._count = 1.0
+        y, shift, mean, m2, g, o = self._torch
+        d = y - shift
+        delta = d - mean
+        mean += delta / self._count
+        m2 += delta * (d - mean)
+        self._count += 1.0
+        return g * y + o
+
+
+class BlockStatsPixelsCase(BlockStatsCase):
+    """The statistical method's accumulation with one pixel per thread and
+    32-bit loads (accumulate_moments): the baseline of the "x4" kernel."""
+
+    name = "block_stats_px1"
+
+    def __init__(self, device, batch, height, width, rng):
+        super().__init__(device, batch, height, width, rng)
+        self.est.kernel = "pixels"
 
 
 class CorrelationCase(Case):
@@ -237,7 +309,8 @@ class FitCase(Case):
         return phi, ev, np.abs(ev).max(axis=1), np.linalg.det(phi), q[:, 0, 1] / q[:, 1, 1]
 
 
-CASES = {c.name: c for c in (LMSCase, LMSOnePixelCase, RLSCase, BlockStatsCase, CorrelationCase, FitCase)}
+CASES = {c.name: c for c in (LMSCase, LMSQuadsCase, LMSOnePixelCase, RLSCase, RLSRowsCase, BlockStatsCase,
+                             BlockStatsPixelsCase, CorrelationCase, FitCase)}
 
 
 def end_to_end(device: str, sequences: int, frames: int, height: int, width: int, writer_threads=None) -> dict:
@@ -306,7 +379,7 @@ def graph_step_time(case, dev, steps: int = 20, repeats: int = 7) -> float:
     return t / (steps * case.frames_per_call)
 
 
-def run(device: str, cases: list, sizes: list, quick: bool) -> dict:
+def run(device: str, cases: list, sizes: list, quick: bool, rows_per_thread=None) -> dict:
     rng = np.random.default_rng(0)
     dev = wp.get_device(device)
     sync = lambda: wp.synchronize_device(dev)  # noqa: E731
@@ -320,13 +393,17 @@ def run(device: str, cases: list, sizes: list, quick: bool) -> dict:
     for name in cases:
         for batch, height, width in sizes:
             case = CASES[name](device, batch, height, width, rng)
+            if rows_per_thread and hasattr(case, "est"):
+                case.est.rows_per_thread = rows_per_thread
             pixels = batch * height * width
             t_warp = best_time(case.warp_step, repeats, inner, sync) / case.frames_per_call
             t0 = time.perf_counter()
             case.numpy_step()
             slow = time.perf_counter() - t0 > 0.2  # e.g. linalg over millions of matrices
             t_numpy = best_time(case.numpy_step, 2 if slow else repeats, 1 if slow else max(1, inner // 4))
-            row = {"case": name, "shape": [batch, height, width], "warp_ms": t_warp * 1e3,
+            est = getattr(case, "est", None)
+            row = {"case": name, "shape": [batch, height, width], "kernel": getattr(est, "kernel", None),
+                   "rows_per_thread": getattr(est, "rows_per_thread", None), "warp_ms": t_warp * 1e3,
                    "numpy_ms": t_numpy * 1e3, "speedup_vs_numpy": t_numpy / t_warp,
                    "mpix_frames_per_s": pixels / t_warp / 1e6, "bytes_per_pixel": case.bytes_per_pixel,
                    "effective_GBps": pixels * case.bytes_per_pixel / t_warp / 1e9}
@@ -354,7 +431,8 @@ def _torch_if_cuda(dev):
 
 def _format(row) -> str:
     b, h, w = row["shape"]
-    text = (f"{row['case']:<6} ({b:>2}, {h}, {w})  warp {row['warp_ms']:8.3f} ms  numpy {row['numpy_ms']:8.3f} ms  "
+    kernel = f"[{row['kernel']}{'/' + str(row['rows_per_thread']) if row['kernel'] == 'strips' else ''}]"
+    text = (f"{row['case']:<6} {kernel if row['kernel'] else '':<11} ({b:>2}, {h}, {w})  warp {row['warp_ms']:8.3f} ms  numpy {row['numpy_ms']:8.3f} ms  "
             f"x{row['speedup_vs_numpy']:5.2f} vs numpy  {row['mpix_frames_per_s']:8.1f} Mpix*frames/s  "
             f"{row['effective_GBps']:7.1f} GB/s")
     if "graph_ms" in row:
@@ -372,6 +450,7 @@ def main(argv=None):
     p.add_argument("--size", nargs=3, type=int, action="append", metavar=("B", "H", "W"))
     p.add_argument("--quick", action="store_true", help="one size, few repetitions (< 1 min on CPU)")
     p.add_argument("--json", help="write the report as JSON to this path")
+    p.add_argument("--rows-per-thread", type=int, help='rows per CUDA thread of the "strips" kernels (LMS, RLS)')
     p.add_argument("--e2e", nargs=4, type=int, metavar=("SEQS", "FRAMES", "H", "W"),
                    help="also run nuc-warp correct end to end on SEQS raw sequences (EXR output) against "
                         "writing the EXR frames alone (--quick: 2 x 32 x 512 x 640)")
@@ -380,7 +459,7 @@ def main(argv=None):
     device = args.device or ("cuda:0" if wp.get_cuda_device_count() else "cpu")
     sizes = [tuple(s) for s in args.size] if args.size else (QUICK_SIZES if args.quick else DEFAULT_SIZES)
     print(f"nuc-warp bench on {device} ({wp.get_device(device).name}), warp {wp.__version__}")
-    report = run(device, args.case, sizes, args.quick)
+    report = run(device, args.case, sizes, args.quick, args.rows_per_thread)
     e2e = args.e2e or ((2, 32, 512, 640) if args.quick else None)
     if e2e:
         row = end_to_end(device, *e2e)

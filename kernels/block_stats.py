@@ -210,3 +210,72 @@ def accumulate_moments_image(
     image = wp.tid()
     accumulate_image_cpp(frames, frame_offset, num_frames, count, gain, offset, write_corrected, height, width, image, shift,
                          mean, m2, corrected)
+
+
+# The CUDA path: 4 consecutive pixels per thread with 16-byte loads and stores
+# (Warp's vector types are 4-byte aligned, so its own loads are 32-bit; see
+# kernels/lms.py). Same arithmetic as ``accumulate_moments``; plain C++, so
+# the same code runs (and is tested) on the CPU backend.
+ACCUMULATE_X4_CPP = r"""
+    struct alignas(16) F4 { float v[4]; };
+    auto ld = [](const float* p) { return *reinterpret_cast<const F4*>(p); };
+    const long p = 4 * (long)thread, n_pix = gain.shape[0];
+    if (count == 1.0f) *reinterpret_cast<F4*>(shift.data + p) = ld(frames.data + frame_offset + p);
+    const F4 s = ld(shift.data + p), g = ld(gain.data + p), o = ld(offset.data + p);
+    F4 m = ld(mean.data + p), q = ld(m2.data + p);
+    for (int t = 0; t < num_frames; ++t) {
+        const long k = frame_offset + (long)t * n_pix + p;
+        const F4 y = ld(frames.data + k);
+        const float n = count + (float)t;
+        F4 x;
+#pragma unroll
+        for (int c = 0; c < 4; ++c) {
+            const float d = y.v[c] - s.v[c];
+            const float delta = d - m.v[c];
+            m.v[c] = m.v[c] + delta / n;
+            q.v[c] = q.v[c] + delta * (d - m.v[c]);
+            x.v[c] = g.v[c] * y.v[c] + o.v[c];
+        }
+        if (write_corrected) *reinterpret_cast<F4*>(corrected.data + k) = x;
+    }
+    *reinterpret_cast<F4*>(mean.data + p) = m;
+    *reinterpret_cast<F4*>(m2.data + p) = q;
+"""
+
+
+@wp.func_native(ACCUMULATE_X4_CPP)
+def accumulate_x4_cpp(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    num_frames: int,
+    count: float,
+    gain: wp.array(dtype=wp.float32),
+    offset: wp.array(dtype=wp.float32),
+    write_corrected: int,
+    thread: int,
+    shift: wp.array(dtype=wp.float32),
+    mean: wp.array(dtype=wp.float32),
+    m2: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+): ...
+
+
+@wp.kernel
+def accumulate_moments_x4(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    num_frames: int,
+    count: float,
+    gain: wp.array(dtype=wp.float32),
+    offset: wp.array(dtype=wp.float32),
+    write_corrected: int,
+    shift: wp.array(dtype=wp.float32),
+    mean: wp.array(dtype=wp.float32),
+    m2: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+):
+    """``accumulate_moments`` for 4 consecutive pixels per thread; launch over
+    B*H*W/4. Needs B*H*W % 4 == 0, 16-byte aligned arrays and ``frame_offset``
+    % 4 == 0 (nuc_warp.estimator.strips_fit)."""
+    accumulate_x4_cpp(frames, frame_offset, num_frames, count, gain, offset, write_corrected, wp.tid(), shift, mean,
+                      m2, corrected)

@@ -411,3 +411,153 @@ def update_lms_image(
     image = wp.tid()
     lms_image_cpp(frames, frame_offset, gain_in, offset_in, height, width, cross, step, adaptive, image, scratch,
                   gain_out, offset_out, corrected)
+
+
+# The CUDA path: 4 columns x ``rows_per_thread`` rows per thread, 16-byte
+# vector loads and stores (Warp's own vector types are only 4-byte aligned,
+# so its array loads compile to 32-bit accesses: a warp's 4-pixel loads then
+# span 4x the bytes they use). The 3x3 window slides down the rows: each row
+# of y, g, o is loaded once per thread, the left and right neighbour columns
+# as scalars (L1 hits: the neighbouring threads load those lines). Plain C++,
+# so the same code runs (and is tested) on the CPU backend.
+LMS_STRIPS_CPP = r"""
+    struct alignas(16) F4 { float v[4]; };
+    const int W = width, H = height, K = rows_per_thread;
+    const int quads = W >> 2;
+    const int strips = (H + K - 1) / K;
+    const int c = (int)(thread % quads);
+    const long rest = thread / quads;
+    const int i0 = (int)(rest % strips) * K;
+    const int i1 = i0 + K < H ? i0 + K : H;
+    const long img = (rest / strips) * (long)H * W;
+    const int j0 = 4 * c;
+    const float wl = c > 0 ? 1.0f : 0.0f, wr = c < quads - 1 ? 1.0f : 0.0f;
+    const int jl = c > 0 ? j0 - 1 : j0, jr = c < quads - 1 ? j0 + 4 : j0 + 3;
+    const float* __restrict Y = frames.data + frame_offset + img;
+    const float* __restrict G = gain_in.data + img;
+    const float* __restrict O = offset_in.data + img;
+    // a window row: x = g*y + o and y at columns j0-1 .. j0+4, zero outside
+    // the image; returns 1 for a row inside the image, else 0
+    auto load = [&](int i, float* x, float* y, F4& g4, F4& o4, F4& y4) -> float {
+        if (i < 0 || i >= H) {
+#pragma unroll
+            for (int k = 0; k < 6; ++k) { x[k] = 0.0f; y[k] = 0.0f; }
+            return 0.0f;
+        }
+        const long r = (long)i * W;
+        y4 = *reinterpret_cast<const F4*>(Y + r + j0);
+        g4 = *reinterpret_cast<const F4*>(G + r + j0);
+        o4 = *reinterpret_cast<const F4*>(O + r + j0);
+#pragma unroll
+        for (int k = 0; k < 4; ++k) { y[k + 1] = y4.v[k]; x[k + 1] = g4.v[k] * y4.v[k] + o4.v[k]; }
+        const float yl = Y[r + jl], yr = Y[r + jr];
+        x[0] = wl * (G[r + jl] * yl + O[r + jl]);
+        y[0] = wl * yl;
+        x[5] = wr * (G[r + jr] * yr + O[r + jr]);
+        y[5] = wr * yr;
+        return 1.0f;
+    };
+    float xu[6], yu[6], xc[6], yc[6], xd[6], yd[6];
+    F4 gc, oc, y4c, gd, od, y4d;
+    const float cw[6] = {wl, 1.0f, 1.0f, 1.0f, 1.0f, wr};
+    float wu = load(i0 - 1, xu, yu, gd, od, y4d);
+    load(i0, xc, yc, gc, oc, y4c);
+    for (int i = i0; i < i1; ++i) {
+        const float wd = load(i + 1, xd, yd, gd, od, y4d);
+        const float rows_in = wu + 1.0f + wd;
+        F4 go, oo, xo;
+#pragma unroll
+        for (int k = 0; k < 4; ++k) {
+            float total, count, sy = 0.0f, syy = 0.0f, n = 1.0f;
+            if (cross) {
+                total = xc[k] + xc[k + 2] + xu[k + 1] + xd[k + 1];
+                count = cw[k] + cw[k + 2] + wu + wd;
+                if (adaptive) {
+                    sy = yc[k] + yc[k + 1] + yc[k + 2] + yu[k + 1] + yd[k + 1];
+                    syy = yc[k] * yc[k] + yc[k + 1] * yc[k + 1] + yc[k + 2] * yc[k + 2]
+                        + yu[k + 1] * yu[k + 1] + yd[k + 1] * yd[k + 1];
+                    n = count + 1.0f;
+                }
+            } else {
+                total = 0.0f;
+#pragma unroll
+                for (int m = k; m < k + 3; ++m) total += xu[m] + xc[m] + xd[m];
+                count = rows_in * (cw[k] + 1.0f + cw[k + 2]);
+                if (adaptive) {
+#pragma unroll
+                    for (int m = k; m < k + 3; ++m) {
+                        sy += yu[m] + yc[m] + yd[m];
+                        syy += yu[m] * yu[m] + yc[m] * yc[m] + yd[m] * yd[m];
+                    }
+                    n = count;
+                }
+            }
+            float eta = step;
+            if (adaptive) {
+                const float mean = sy / n;
+                const float v = syy / n - mean * mean;
+                eta = step / (1.0f + (v > 0.0f ? v : 0.0f));
+            }
+            const float x = xc[k + 1];
+            const float err = x - total / count;
+            go.v[k] = gc.v[k] - eta * err * y4c.v[k];
+            oo.v[k] = oc.v[k] - eta * err;
+            xo.v[k] = x;
+        }
+        const long p = img + (long)i * W + j0;
+        *reinterpret_cast<F4*>(gain_out.data + p) = go;
+        *reinterpret_cast<F4*>(offset_out.data + p) = oo;
+        *reinterpret_cast<F4*>(corrected.data + frame_offset + p) = xo;
+        // slide the window down one row
+#pragma unroll
+        for (int k = 0; k < 6; ++k) { xu[k] = xc[k]; yu[k] = yc[k]; xc[k] = xd[k]; yc[k] = yd[k]; }
+        gc = gd; oc = od; y4c = y4d;
+        wu = 1.0f;
+    }
+"""
+
+
+@wp.func_native(LMS_STRIPS_CPP)
+def lms_strips_cpp(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    gain_in: wp.array(dtype=wp.float32),
+    offset_in: wp.array(dtype=wp.float32),
+    height: int,
+    width: int,
+    cross: int,
+    step: float,
+    adaptive: int,
+    rows_per_thread: int,
+    thread: int,
+    gain_out: wp.array(dtype=wp.float32),
+    offset_out: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+): ...
+
+
+@wp.kernel
+def update_lms_3x3_strips(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    gain_in: wp.array(dtype=wp.float32),
+    offset_in: wp.array(dtype=wp.float32),
+    height: int,
+    width: int,
+    cross: int,
+    step: float,
+    adaptive: int,
+    rows_per_thread: int,
+    gain_out: wp.array(dtype=wp.float32),
+    offset_out: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+):
+    """The step of ``update_lms_3x3`` for a strip of 4 columns x
+    ``rows_per_thread`` rows per thread; launch over
+    B * ceil(H / rows_per_thread) * W/4. Needs W % 4 == 0, every array
+    16-byte aligned and ``frame_offset`` % 4 == 0 (nuc_warp.estimator.strips_fit);
+    other
+    arguments as in ``update_lms_pixels``."""
+    lms_strips_cpp(frames, frame_offset, gain_in, offset_in, height, width, cross, step, adaptive, rows_per_thread,
+                   wp.tid(), gain_out, offset_out, corrected)
+

@@ -111,12 +111,39 @@ def update_rls(
     p22[p] = n22
 
 
+# One pixel's update in C++ (the arithmetic of ``update_rls``), shared by the
+# CPU and the CUDA vector-load paths: y the raw value, d the desired value;
+# g, o, P (p11, p12, p22) updated in place.
+RLS_PIXEL_CPP = r"""
+    const float inv_lambda = 1.0f / forgetting;
+    auto rls_pixel = [&](float y, float d, float& g, float& o, float& a11, float& a12, float& a22) {
+        const float q1 = a11 * y + a12, q2 = a12 * y + a22;
+        float den = forgetting + y * q1 + q2;
+        den = den > 1.0e-12f ? den : 1.0e-12f;
+        const float e = d - (g * y + o);
+        const float inv_den = 1.0f / den;
+        g += q1 * inv_den * e;
+        o += q2 * inv_den * e;
+        float n11 = (a11 - q1 * q1 * inv_den) * inv_lambda;
+        float n22 = (a22 - q2 * q2 * inv_den) * inv_lambda;
+        n11 = n11 < p_min ? p_min : (n11 > p_max ? p_max : n11);
+        n22 = n22 < p_min ? p_min : (n22 > p_max ? p_max : n22);
+        const float bound = sqrtf(n11 * n22) * 0.999999f;
+        float n12 = (a12 - q1 * q2 * inv_den) * inv_lambda;
+        n12 = n12 < -bound ? -bound : (n12 > bound ? bound : n12);
+        a11 = n11;
+        a12 = n12;
+        a22 = n22;
+    };
+"""
+
+
 # The CPU path: one thread per image runs the three per-frame passes
 # (correction, row filter, column filter + update) as C++ loops that clang
 # auto-vectorises; Warp 1.19 does not vectorise its own CPU loops (see
 # kernels/lms.py). Filters are accumulated tap by tap over whole rows (axpy
 # loops); edge columns and rows renormalise the weights like filter_along.
-RLS_IMAGE_CPP = r"""
+RLS_IMAGE_CPP = RLS_PIXEL_CPP + r"""
     const int W = width, H = height, R = radius;
     const long base = (long)image * H * W;
     const float* __restrict w = weights.data;
@@ -124,7 +151,6 @@ RLS_IMAGE_CPP = r"""
     float wsum = 0.0f;
     for (int t = 0; t <= 2 * R; ++t) wsum += w[t];
     const float inv_wsum = 1.0f / wsum;
-    const float inv_lambda = 1.0f / forgetting;
     // pass 1: x = g*y + o, then its row filter into rows
     for (int i = 0; i < H; ++i) {
         const long row = base + (long)i * W;
@@ -170,26 +196,7 @@ RLS_IMAGE_CPP = r"""
         float* __restrict a11 = p11.data + row;
         float* __restrict a12 = p12.data + row;
         float* __restrict a22 = p22.data + row;
-        for (int j = 0; j < W; ++j) {
-            const float d = acc[j] * inv_norm;
-            const float yj = y[j], q1 = a11[j] * yj + a12[j], q2 = a12[j] * yj + a22[j];
-            float den = forgetting + yj * q1 + q2;
-            den = den > 1.0e-12f ? den : 1.0e-12f;
-            const float e = d - (g[j] * yj + o[j]);
-            const float inv_den = 1.0f / den;
-            g[j] += q1 * inv_den * e;
-            o[j] += q2 * inv_den * e;
-            float n11 = (a11[j] - q1 * q1 * inv_den) * inv_lambda;
-            float n22 = (a22[j] - q2 * q2 * inv_den) * inv_lambda;
-            n11 = n11 < p_min ? p_min : (n11 > p_max ? p_max : n11);
-            n22 = n22 < p_min ? p_min : (n22 > p_max ? p_max : n22);
-            const float bound = sqrtf(n11 * n22) * 0.999999f;
-            float n12 = (a12[j] - q1 * q2 * inv_den) * inv_lambda;
-            n12 = n12 < -bound ? -bound : (n12 > bound ? bound : n12);
-            a11[j] = n11;
-            a12[j] = n12;
-            a22[j] = n22;
-        }
+        for (int j = 0; j < W; ++j) rls_pixel(y[j], acc[j] * inv_norm, g[j], o[j], a11[j], a12[j], a22[j]);
     }
 """
 
@@ -244,3 +251,185 @@ def update_rls_image(
     image = wp.tid()
     rls_image_cpp(frames, frame_offset, height, width, weights, radius, forgetting, p_min, p_max, image, scratch,
                   rows, corrected, gain, offset, p11, p12, p22)
+
+
+# The CUDA path: the whole step in one launch, 4 columns x ``rows_per_thread``
+# rows per thread, 16-byte loads and stores (see kernels/lms.py). Each row of
+# x = g*y + o is filtered along the row once (the quads left and right give
+# the 4 columns of halo), and the last 2r+1 filtered rows stay in registers
+# as a ring sliding down the strip, so the column pass needs no intermediate
+# buffer. The newest filtered row (row i + r for output row i) sits at ring
+# slot 8; slot s holds row i + r - 8 + s. Radius r <= 4 (window <= 9). The
+# gain and offset are ping-ponged (neighbours read the state before the
+# step); P is updated in place. Plain C++: the same code runs on the CPU.
+RLS_STRIPS_CPP = RLS_PIXEL_CPP + r"""
+    struct alignas(16) F4 { float v[4]; };
+    const int W = width, H = height, K = rows_per_thread, R = radius;
+    const int quads = W >> 2;
+    const int strips = (H + K - 1) / K;
+    const int c = (int)(thread % quads);
+    const long rest = thread / quads;
+    const int i0 = (int)(rest % strips) * K;
+    const int i1 = i0 + K < H ? i0 + K : H;
+    const long img = (rest / strips) * (long)H * W;
+    const int j0 = 4 * c;
+    const bool has_left = c > 0, has_right = c < quads - 1;
+    const float* __restrict Y = frames.data + frame_offset + img;
+    const float* __restrict G = gain_in.data + img;
+    const float* __restrict O = offset_in.data + img;
+    // wt[m]: tap of the column at offset m - 4; ws[s]: tap of ring slot s
+    float wt[9], ws[9];
+#pragma unroll
+    for (int m = 0; m < 9; ++m) {
+        const int t = m - 4;
+        wt[m] = (t >= -R && t <= R) ? weights.data[t + R] : 0.0f;
+        const int u = m - 8 + 2 * R;  // slot m holds the row at offset m - 8 + r
+        ws[m] = u >= 0 ? weights.data[u] : 0.0f;
+    }
+    // the row filter's norm at each of the 4 columns (taps inside the image)
+    float inv_hnorm[4];
+#pragma unroll
+    for (int k = 0; k < 4; ++k) {
+        float s = 0.0f;
+#pragma unroll
+        for (int m = 0; m < 9; ++m) {
+            const int pos = k + m;  // column j0 - 4 + pos
+            const bool inside = pos < 4 ? has_left : (pos < 8 ? true : has_right);
+            s += inside ? wt[m] : 0.0f;
+        }
+        inv_hnorm[k] = 1.0f / s;
+    }
+    auto ld = [](const float* p) { return *reinterpret_cast<const F4*>(p); };
+    float ring[9][4], valid[9];
+#pragma unroll
+    for (int s = 0; s < 9; ++s) {
+        valid[s] = 0.0f;
+#pragma unroll
+        for (int k = 0; k < 4; ++k) ring[s][k] = 0.0f;
+    }
+    // shift the ring up one slot and put row q, filtered along the row, in slot 8
+    auto push = [&](int q) {
+#pragma unroll
+        for (int s = 0; s < 8; ++s) {
+            valid[s] = valid[s + 1];
+#pragma unroll
+            for (int k = 0; k < 4; ++k) ring[s][k] = ring[s + 1][k];
+        }
+        if (q < 0 || q >= H) {
+            valid[8] = 0.0f;
+#pragma unroll
+            for (int k = 0; k < 4; ++k) ring[8][k] = 0.0f;
+            return;
+        }
+        const long r = (long)q * W + j0;
+        float x[12];
+#pragma unroll
+        for (int part = 0; part < 3; ++part) {
+            const bool inside = part == 0 ? has_left : (part == 1 ? true : has_right);
+            if (inside) {
+                const long p = r + 4 * (part - 1);
+                const F4 y4 = ld(Y + p), g4 = ld(G + p), o4 = ld(O + p);
+#pragma unroll
+                for (int k = 0; k < 4; ++k) x[4 * part + k] = g4.v[k] * y4.v[k] + o4.v[k];
+            } else {
+#pragma unroll
+                for (int k = 0; k < 4; ++k) x[4 * part + k] = 0.0f;
+            }
+        }
+        valid[8] = 1.0f;
+#pragma unroll
+        for (int k = 0; k < 4; ++k) {
+            float s = 0.0f;
+#pragma unroll
+            for (int m = 0; m < 9; ++m) s += wt[m] * x[k + m];
+            ring[8][k] = s * inv_hnorm[k];
+        }
+    };
+    for (int q = i0 - R; q < i0 + R; ++q) push(q);
+    for (int i = i0; i < i1; ++i) {
+        push(i + R);
+        float vnorm = 0.0f;
+#pragma unroll
+        for (int s = 0; s < 9; ++s) vnorm += ws[s] * valid[s];
+        const float inv_vnorm = 1.0f / vnorm;
+        const long p = img + (long)i * W + j0;
+        const F4 y4 = ld(Y + (long)i * W + j0), g4 = ld(G + (long)i * W + j0), o4 = ld(O + (long)i * W + j0);
+        F4 a11 = ld(p11.data + p), a12 = ld(p12.data + p), a22 = ld(p22.data + p);
+        F4 go, oo, xo;
+#pragma unroll
+        for (int k = 0; k < 4; ++k) {
+            float d = 0.0f;
+#pragma unroll
+            for (int s = 0; s < 9; ++s) d += ws[s] * ring[s][k];
+            go.v[k] = g4.v[k];
+            oo.v[k] = o4.v[k];
+            xo.v[k] = g4.v[k] * y4.v[k] + o4.v[k];
+            rls_pixel(y4.v[k], d * inv_vnorm, go.v[k], oo.v[k], a11.v[k], a12.v[k], a22.v[k]);
+        }
+        *reinterpret_cast<F4*>(gain_out.data + p) = go;
+        *reinterpret_cast<F4*>(offset_out.data + p) = oo;
+        *reinterpret_cast<F4*>(corrected.data + frame_offset + p) = xo;
+        *reinterpret_cast<F4*>(p11.data + p) = a11;
+        *reinterpret_cast<F4*>(p12.data + p) = a12;
+        *reinterpret_cast<F4*>(p22.data + p) = a22;
+    }
+"""
+
+MAX_STRIPS_RADIUS = 4  # update_rls_strips keeps 2*4 + 1 filtered rows and 4 halo columns a side
+
+
+@wp.func_native(RLS_STRIPS_CPP)
+def rls_strips_cpp(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    gain_in: wp.array(dtype=wp.float32),
+    offset_in: wp.array(dtype=wp.float32),
+    height: int,
+    width: int,
+    weights: wp.array(dtype=wp.float32),
+    radius: int,
+    forgetting: float,
+    p_min: float,
+    p_max: float,
+    rows_per_thread: int,
+    thread: int,
+    gain_out: wp.array(dtype=wp.float32),
+    offset_out: wp.array(dtype=wp.float32),
+    p11: wp.array(dtype=wp.float32),
+    p12: wp.array(dtype=wp.float32),
+    p22: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+): ...
+
+
+@wp.kernel
+def update_rls_strips(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    gain_in: wp.array(dtype=wp.float32),
+    offset_in: wp.array(dtype=wp.float32),
+    height: int,
+    width: int,
+    weights: wp.array(dtype=wp.float32),
+    radius: int,
+    forgetting: float,
+    p_min: float,
+    p_max: float,
+    rows_per_thread: int,
+    gain_out: wp.array(dtype=wp.float32),
+    offset_out: wp.array(dtype=wp.float32),
+    p11: wp.array(dtype=wp.float32),
+    p12: wp.array(dtype=wp.float32),
+    p22: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+):
+    """One whole RLS step (correction, separable filter, update) for a strip of
+    4 columns x ``rows_per_thread`` rows per thread; launch over
+    B * ceil(H / rows_per_thread) * W/4. Needs radius <= MAX_STRIPS_RADIUS,
+    W % 4 == 0, 16-byte aligned arrays and ``frame_offset`` % 4 == 0.
+
+    gain_in, offset_in -> gain_out, offset_out: g, o before and after the step
+    (separate buffers); p11, p12, p22 updated in place; ``corrected`` receives
+    x = g*y + o before the update. Other arguments as in ``update_rls``."""
+    rls_strips_cpp(frames, frame_offset, gain_in, offset_in, height, width, weights, radius, forgetting, p_min,
+                   p_max, rows_per_thread, wp.tid(), gain_out, offset_out, p11, p12, p22, corrected)

@@ -128,6 +128,13 @@ class Estimator:
         self.samples += 1
 
 
+def strips_fit(width: int, *arrays) -> bool:
+    """Whether the vector-load "strips" kernels (kernels/lms.py, rls.py) may
+    run: W % 4 == 0 and every array's data 16-byte aligned (frame offsets into
+    them are then multiples of 4 as well)."""
+    return width % 4 == 0 and all(a.ptr % 16 == 0 for a in arrays)
+
+
 def collect_history(estimator: Estimator) -> list:
     """Attach an observer that copies every parameter sample to the host.
 

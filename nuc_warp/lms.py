@@ -5,7 +5,7 @@ from __future__ import annotations
 import warp as wp
 
 from .errors import InputError
-from .estimator import Estimator
+from .estimator import Estimator, strips_fit
 from .kernels import lms as lms_kernels
 
 NEIGHBOURHOODS = ("box", "cross")
@@ -51,17 +51,9 @@ class LMSEstimator(Estimator):
         self.offset = wp.zeros(n, dtype=wp.float32, device=self.device)
         self._gain_next = wp.empty(n, dtype=wp.float32, device=self.device)
         self._offset_next = wp.empty(n, dtype=wp.float32, device=self.device)
-        # The per-image kernel runs vectorised C++ row loops: right for Warp's
-        # serial CPU backend, wrong for a GPU (B threads, uncoalesced).
-        self.use_image_kernel = self.device.is_cpu and self.window == 3
-        self._scratch = wp.empty(4 * batch * width if self.use_image_kernel else 1, dtype=wp.float32,
-                                 device=self.device)
-        self.use_3x3_kernel = True  # elsewhere, a 3x3 window runs the unrolled per-pixel kernel
-        # CUDA kernel variant: 1 or 4 pixels per thread (update_lms_3x3 or
-        # update_lms_3x3_x4); on an H100 at (16, 512, 640) 4 ran at 42 % of the
-        # copy bandwidth and 1 at 37 % (bench/ case lms_px1). A 4x8 strip per
-        # thread sliding down the rows was tried and ran at 8 % (removed).
-        self.pixels_per_thread = 4
+        self.kernel = default_kernel(self.device, self.window, width)
+        self.rows_per_thread = 8  # the "strips" kernel: rows each CUDA thread slides down (bench/: lms_rows)
+        self._scratch = wp.empty(4 * batch * width, dtype=wp.float32, device=self.device)  # "image" rows
 
     @property
     def parameters(self) -> dict:
@@ -74,25 +66,49 @@ class LMSEstimator(Estimator):
 
     def step(self, frames, frame_offset, corrected):
         cross = int(self.neighbourhood == "cross")
+        state = [self.gain, self.offset]
         outputs = [self._gain_next, self._offset_next, corrected]
-        if self.use_image_kernel:
+        common = [self.height, self.width, cross, self.step_size, int(self.adaptive)]
+        kernel = self.kernel
+        if kernel == "strips" and not (frame_offset % 4 == 0 and strips_fit(self.width, frames, corrected,
+                                                                                         *state, *outputs[:2])):
+            kernel = "3x3_x4"  # e.g. frames in a buffer that is not 16-byte aligned
+        if kernel == "image":
             wp.launch(lms_kernels.update_lms_image, self.batch,
-                      inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, cross,
-                              self.step_size, int(self.adaptive), self._scratch],
+                      inputs=[frames, frame_offset, *state, *common, self._scratch], outputs=outputs,
+                      device=self.device)
+        elif kernel == "strips":
+            k = self.rows_per_thread
+            wp.launch(lms_kernels.update_lms_3x3_strips, self.batch * (-(-self.height // k)) * (self.width // 4),
+                      inputs=[frames, frame_offset, *state, *common, k], outputs=outputs, device=self.device)
+        elif kernel == "3x3_x4":
+            wp.launch(lms_kernels.update_lms_3x3_x4, self.batch * self.height * ((self.width + 3) // 4),
+                      inputs=[frames, frame_offset, *state, *common], outputs=outputs, device=self.device)
+        elif kernel == "3x3":
+            wp.launch(lms_kernels.update_lms_3x3, self.num_pixels, inputs=[frames, frame_offset, *state, *common],
                       outputs=outputs, device=self.device)
-        elif self.window == 3 and self.use_3x3_kernel:
-            inputs = [frames, frame_offset, self.gain, self.offset, self.height, self.width, cross, self.step_size,
-                      int(self.adaptive)]
-            if self.pixels_per_thread == 4:
-                wp.launch(lms_kernels.update_lms_3x3_x4, self.batch * self.height * ((self.width + 3) // 4),
-                          inputs=inputs, outputs=outputs, device=self.device)
-            else:
-                wp.launch(lms_kernels.update_lms_3x3, self.num_pixels, inputs=inputs, outputs=outputs,
-                          device=self.device)
         else:
             wp.launch(lms_kernels.update_lms_pixels, self.num_pixels,
-                      inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width,
-                              self.window // 2, cross, self.step_size, int(self.adaptive)],
+                      inputs=[frames, frame_offset, *state, self.height, self.width, self.window // 2, cross,
+                              self.step_size, int(self.adaptive)],
                       outputs=outputs, device=self.device)
         self.gain, self._gain_next = self._gain_next, self.gain
         self.offset, self._offset_next = self._offset_next, self.offset
+
+
+KERNELS = ("image", "strips", "3x3_x4", "3x3", "pixels")
+
+
+def default_kernel(device, window: int, width: int) -> str:
+    """The LMS kernel variant (kernels/lms.py) for a device and window.
+
+    CPU, 3x3: ``image`` (one thread per image, vectorised C++ rows; Warp's CPU
+    backend runs a launch as one serial loop). CUDA, 3x3: ``strips`` (4 columns
+    x ``rows_per_thread`` rows per thread, 16-byte loads) when W % 4 == 0, else
+    ``3x3_x4``. Larger windows: ``pixels``.
+    """
+    if window != 3:
+        return "pixels"
+    if device.is_cpu:
+        return "image"
+    return "strips" if width % 4 == 0 else "3x3_x4"

@@ -6,7 +6,7 @@ import numpy as np
 import warp as wp
 
 from .errors import InputError
-from .estimator import Estimator
+from .estimator import Estimator, strips_fit
 from .kernels import rls as rls_kernels
 
 FILTERS = ("box", "gaussian")
@@ -70,9 +70,11 @@ class RLSEstimator(Estimator):
         self.p12 = wp.zeros(n, dtype=wp.float32, device=dev)
         self.p22 = wp.full(n, self.delta, dtype=wp.float32, device=dev)
         self._rows = wp.empty(n, dtype=wp.float32, device=dev)
-        # CPU: one thread per image running vectorised C++ loops (kernels/rls.py)
-        self.use_image_kernel = self.device.is_cpu
-        self._scratch = wp.empty(batch * width if self.use_image_kernel else 1, dtype=wp.float32, device=dev)
+        self._gain_next = wp.empty(n, dtype=wp.float32, device=dev)
+        self._offset_next = wp.empty(n, dtype=wp.float32, device=dev)
+        self._scratch = wp.empty(batch * width, dtype=wp.float32, device=dev)  # the "image" kernel's row
+        self.kernel = default_kernel(self.device, self.window, width)
+        self.rows_per_thread = 8  # the "strips" kernel: rows each CUDA thread slides down (bench/: rls_rows)
 
     @property
     def parameters(self) -> dict:
@@ -80,20 +82,53 @@ class RLSEstimator(Estimator):
                 "sigma": self.sigma}
 
     def graph_safe(self, num_frames):
-        return not self.observers and not self.sample_every  # the state is updated in place
+        if self.observers or self.sample_every:
+            return False
+        # "strips" ping-pongs g and o: an even number of swaps ends where it started
+        return self.kernel != "strips" or num_frames % 2 == 0
 
     def step(self, frames, frame_offset, corrected):
-        n, dev, r = self.num_pixels, self.device, self.window // 2
-        if self.use_image_kernel:
+        dev, r = self.device, self.window // 2
+        state = [self.gain, self.offset, self.p11, self.p12, self.p22]
+        kernel = self.kernel
+        if kernel == "strips" and not (frame_offset % 4 == 0 and strips_fit(
+                self.width, frames, corrected, *state, self._gain_next, self._offset_next)):
+            kernel = "rows"  # e.g. frames in a buffer that is not 16-byte aligned
+        if kernel == "image":
             wp.launch(rls_kernels.update_rls_image, self.batch,
                       inputs=[frames, frame_offset, self.height, self.width, self.taps, r, self.forgetting,
                               self.p_min, self.p_max, self._scratch, self._rows],
-                      outputs=[corrected, self.gain, self.offset, self.p11, self.p12, self.p22], device=dev)
-            return
-        wp.launch(rls_kernels.correct_and_filter_rows, n,
-                  inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, self.taps, r],
-                  outputs=[corrected, self._rows], device=dev)
-        wp.launch(rls_kernels.update_rls, n,
-                  inputs=[frames, frame_offset, self._rows, self.height, self.width, self.taps, r,
-                          self.forgetting, self.p_min, self.p_max],
-                  outputs=[self.gain, self.offset, self.p11, self.p12, self.p22], device=dev)
+                      outputs=[corrected, *state], device=dev)
+        elif kernel == "strips":
+            k = self.rows_per_thread
+            wp.launch(rls_kernels.update_rls_strips, self.batch * (-(-self.height // k)) * (self.width // 4),
+                      inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, self.taps, r,
+                              self.forgetting, self.p_min, self.p_max, k],
+                      outputs=[self._gain_next, self._offset_next, self.p11, self.p12, self.p22, corrected],
+                      device=dev)
+            self.gain, self._gain_next = self._gain_next, self.gain
+            self.offset, self._offset_next = self._offset_next, self.offset
+        else:
+            wp.launch(rls_kernels.correct_and_filter_rows, self.num_pixels,
+                      inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, self.taps, r],
+                      outputs=[corrected, self._rows], device=dev)
+            wp.launch(rls_kernels.update_rls, self.num_pixels,
+                      inputs=[frames, frame_offset, self._rows, self.height, self.width, self.taps, r,
+                              self.forgetting, self.p_min, self.p_max],
+                      outputs=state, device=dev)
+
+
+KERNELS = ("image", "strips", "rows")
+
+
+def default_kernel(device, window: int, width: int) -> str:
+    """The RLS kernel variant (kernels/rls.py): ``image`` on the CPU (one
+    thread per image, vectorised C++ rows); on CUDA ``strips`` (one launch, 4
+    columns x ``rows_per_thread`` rows per thread, 16-byte loads) when
+    W % 4 == 0 and the window is at most 9, else ``rows`` (two launches: the
+    corrected frame filtered along rows, then the column pass and update)."""
+    if device.is_cpu:
+        return "image"
+    if width % 4 == 0 and window // 2 <= rls_kernels.MAX_STRIPS_RADIUS:
+        return "strips"
+    return "rows"

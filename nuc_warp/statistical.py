@@ -6,7 +6,7 @@ import numpy as np
 import warp as wp
 
 from .errors import InputError
-from .estimator import Estimator
+from .estimator import Estimator, strips_fit
 from .kernels import block_stats as block_kernels
 
 
@@ -81,8 +81,10 @@ class StatisticalEstimator(Estimator):
         self.invalid = wp.zeros(n, dtype=wp.int32, device=dev)
         self.invalid_counts = []
         self.in_block = 0
-        # CPU: one thread per image running a vectorised C++ loop
-        self.use_image_kernel = self.device.is_cpu
+        # the accumulation kernel (kernels/block_stats.py): "image" on the CPU
+        # (one thread per image, vectorised C++ loops); on CUDA "x4" (4 pixels
+        # per thread, 16-byte loads) when B*H*W % 4 == 0, else "pixels"
+        self.kernel = "image" if self.device.is_cpu else ("x4" if n % 4 == 0 else "pixels")
 
     @property
     def parameters(self) -> dict:
@@ -139,9 +141,16 @@ class StatisticalEstimator(Estimator):
         inputs = [frames, frame_offset, num_frames, float(self.in_block + 1), self.gain, self.offset, int(write)]
         self.in_block += num_frames
         outputs = [self.shift, self.mean, self.m2, corrected]
-        if self.use_image_kernel:
+        kernel = self.kernel
+        if kernel == "x4" and not (frame_offset % 4 == 0 and strips_fit(self.num_pixels, frames, corrected, self.gain,
+                                                                         self.offset, *outputs[:3])):
+            kernel = "pixels"  # e.g. frames in a buffer that is not 16-byte aligned
+        if kernel == "image":
             wp.launch(block_kernels.accumulate_moments_image, self.batch,
                       inputs=inputs + [self.height, self.width], outputs=outputs, device=self.device)
+        elif kernel == "x4":
+            wp.launch(block_kernels.accumulate_moments_x4, self.num_pixels // 4, inputs=inputs, outputs=outputs,
+                      device=self.device)
         else:
             wp.launch(block_kernels.accumulate_moments, self.num_pixels, inputs=inputs, outputs=outputs,
                       device=self.device)

@@ -5,7 +5,8 @@ import pytest
 import warp as wp
 
 from nuc_warp import LMSEstimator
-from nuc_warp.estimator import collect_history, to_device_frames
+from nuc_warp.estimator import collect_history, strips_fit, to_device_frames
+from nuc_warp.lms import default_kernel
 from nuc_warp.metrics import mean_psnr, roughness_numpy
 from nuc_warp.reference import lms_step, lms_step_fast
 from nuc_warp.simulate import simulate_sequence
@@ -32,7 +33,7 @@ def assert_rel(actual, expected, rtol=RTOL):
 
 WINDOWS = [(3, "box", False), (3, "cross", False), (3, "box", True), (3, "cross", True), (5, "box", False),
            (5, "cross", True)]
-KERNELS = ["image", "3x3", "3x3_x4", "pixels"]  # all but "pixels" serve 3x3 windows only
+KERNELS = ["image", "strips", "3x3_x4", "3x3", "pixels"]  # all but "pixels" serve 3x3 windows only
 CASES = [(k, *win) for k in KERNELS for win in WINDOWS if k == "pixels" or win[0] == 3]
 
 
@@ -41,18 +42,47 @@ def test_lms_kernel_matches_numpy(device, rng, kernel, window, neighbourhood, ad
     if kernel == "image" and not wp.get_device(device).is_cpu:
         pytest.skip("the per-image kernel is the CPU path")
     n, b, h, w = 6, 3, 11, 17  # odd sizes: every edge and corner case
+    if kernel == "strips":
+        w = 20  # the vector-load kernel needs W % 4 == 0
     frames = rng.uniform(0.1, 0.9, (n, b, h, w)).astype(np.float32)
     est = LMSEstimator(b, h, w, device, step=0.2, window=window, neighbourhood=neighbourhood, adaptive=adaptive)
-    est.use_image_kernel = kernel == "image"
-    est.use_3x3_kernel = kernel.startswith("3x3")
-    est.pixels_per_thread = 4 if kernel == "3x3_x4" else 1
-    corrected = est.process(to_device_frames(frames, device)).numpy().reshape(n, b, h, w)
+    est.kernel = kernel
+    est.rows_per_thread = 4  # strips of 4, 4 and 3 rows
+    check_against_reference(est, frames, window, neighbourhood, adaptive)
+
+
+def check_against_reference(est, frames, window, neighbourhood, adaptive):
+    n, b, h, w = frames.shape
+    device_frames = to_device_frames(frames, est.device)
+    if est.kernel == "strips":  # the kernel must not fall back to 3x3_x4
+        assert strips_fit(w, device_frames, est.gain, est.offset, est._gain_next, est._offset_next)
+    corrected = est.process(device_frames).numpy().reshape(n, b, h, w)
     g_ref, o_ref, x_ref = run_reference(frames, 0.2, window // 2, neighbourhood == "cross", adaptive)
     assert_rel(corrected, x_ref)
     assert_rel(est.gain.numpy().reshape(b, h, w), g_ref)
     assert_rel(est.offset.numpy().reshape(b, h, w), o_ref)
     # the state actually moved: the test would catch a kernel that does nothing
     assert np.abs(o_ref).max() > 1e-2
+
+
+@pytest.mark.parametrize("shape,rows_per_thread", [((2, 4, 4), 1), ((1, 9, 8), 16), ((2, 13, 12), 5)])
+@pytest.mark.parametrize("neighbourhood,adaptive", [("box", True), ("cross", False)])
+def test_strips_kernel_at_any_strip_height(device, rng, shape, rows_per_thread, neighbourhood, adaptive):
+    """One quad per row (W = 4), one strip taller than the image, uneven strips."""
+    b, h, w = shape
+    frames = rng.uniform(0.1, 0.9, (5, b, h, w)).astype(np.float32)
+    est = LMSEstimator(b, h, w, device, step=0.2, neighbourhood=neighbourhood, adaptive=adaptive)
+    est.kernel, est.rows_per_thread = "strips", rows_per_thread
+    check_against_reference(est, frames, 3, neighbourhood, adaptive)
+
+
+def test_default_kernels():
+    assert default_kernel(wp.get_device("cpu"), 3, 640) == "image"
+    assert default_kernel(wp.get_device("cpu"), 5, 640) == "pixels"
+    if wp.get_cuda_device_count():
+        cuda = wp.get_device("cuda:0")
+        assert default_kernel(cuda, 3, 640) == "strips"
+        assert default_kernel(cuda, 3, 642) == "3x3_x4"
 
 
 def test_fast_numpy_baseline_is_the_same_update(rng):

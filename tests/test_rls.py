@@ -5,7 +5,7 @@ import pytest
 import warp as wp
 
 from nuc_warp import RLSEstimator
-from nuc_warp.estimator import to_device_frames
+from nuc_warp.estimator import strips_fit, to_device_frames
 from nuc_warp.metrics import mean_psnr
 from nuc_warp.reference import lowpass, rls_step
 from nuc_warp.rls import filter_taps
@@ -16,17 +16,35 @@ def state_of(est, shape):
     return [a.numpy().reshape(shape) for a in (est.gain, est.offset, est.p11, est.p12, est.p22)]
 
 
-@pytest.mark.parametrize("window,kind", [(5, "box"), (9, "gaussian")])
-@pytest.mark.parametrize("kernel", ["image", "pixels"])
+@pytest.mark.parametrize("window,kind", [(5, "box"), (9, "gaussian"), (3, "gaussian")])
+@pytest.mark.parametrize("kernel", ["image", "strips", "rows"])
 def test_rls_matches_numpy_over_many_frames(device, rng, window, kind, kernel):
     if kernel == "image" and not wp.get_device(device).is_cpu:
         pytest.skip("the per-image kernel is the CPU path")
-    n, b, h, w = 40, 2, 13, 19
+    b, h, w = 2, 13, 19
+    if kernel == "strips":
+        w = 20  # the vector-load kernel needs W % 4 == 0
+    check_against_reference(device, rng, kernel, window, kind, (b, h, w), rows_per_thread=4)
+
+
+@pytest.mark.parametrize("shape,rows_per_thread", [((1, 9, 12), 1), ((2, 11, 16), 16), ((1, 10, 12), 3)])
+def test_strips_kernel_at_any_strip_height(device, rng, shape, rows_per_thread):
+    """Strips of one row, one strip taller than the image, uneven strips; a
+    9-wide window on 12-wide frames: the filter reaches across whole quads."""
+    check_against_reference(device, rng, "strips", 9, "box", shape, rows_per_thread)
+
+
+def check_against_reference(device, rng, kernel, window, kind, shape, rows_per_thread):
+    b, h, w = shape
+    n = 40
     frames = rng.uniform(0.1, 0.9, (n, b, h, w)).astype(np.float32)
     est = RLSEstimator(b, h, w, device, forgetting=0.98, delta=2.0, window=window, filter=kind)
-    est.use_image_kernel = kernel == "image"
-    corrected = est.process(to_device_frames(frames, device)).numpy().reshape(n, b, h, w)
-    taps = filter_taps(window, kind)
+    est.kernel, est.rows_per_thread = kernel, rows_per_thread
+    device_frames = to_device_frames(frames, device)
+    if kernel == "strips":  # the kernel must not fall back to "rows"
+        assert strips_fit(w, device_frames, est.gain, est.offset, est._gain_next, est._offset_next, est.p11)
+    corrected = est.process(device_frames).numpy().reshape(n, b, h, w)
+    taps = filter_taps(est.window, kind)
     ones, zeros = np.ones((b, h, w), np.float32), np.zeros((b, h, w), np.float32)
     state = (ones, zeros, 2.0 * ones, zeros, 2.0 * ones)
     xs = []

@@ -48,16 +48,24 @@ def test_float32_moments_match_float64_over_4000_frames(device, rng, kernel):
     assert np.abs(naive - y64.var(axis=0, ddof=1)).max() > 10 * np.abs(var32 - y64.var(axis=0, ddof=1)).max()
 
 
-def test_both_kernels_give_the_same_block_estimate(rng):
-    frames = rng.uniform(0.2, 0.7, (50, 2, 9, 11)).astype(np.float32)
+@pytest.mark.parametrize("device_name", ["cpu", "cuda"])
+def test_every_kernel_gives_the_same_block_estimate(device_name, rng):
+    if device_name == "cuda" and not wp.get_cuda_device_count():
+        pytest.skip("no CUDA device")
+    device = "cuda:0" if device_name == "cuda" else "cpu"
+    frames = rng.uniform(0.2, 0.7, (50, 2, 9, 12)).astype(np.float32)
+    runs = [("image", 50), ("x4", 50), ("pixels", 50), ("image", 7), ("x4", 7), ("pixels", 1)]
+    if device_name == "cuda":
+        runs = [run for run in runs if run[0] != "image"]
     maps = []
-    for image_kernel, chunk in ((True, 50), (False, 50), (True, 7), (False, 1)):
-        est = StatisticalEstimator(2, 9, 11, "cpu", block=20, t_min=0.2, t_max=0.7)
-        est.use_image_kernel = image_kernel
-        corrected = np.concatenate([est.process(to_device_frames(frames[s:s + chunk], "cpu")).numpy()
+    for kernel, chunk in runs:
+        est = StatisticalEstimator(2, 9, 12, device, block=20, t_min=0.2, t_max=0.7)
+        est.kernel = kernel
+        corrected = np.concatenate([est.process(to_device_frames(frames[s:s + chunk], device)).numpy()
                                     for s in range(0, 50, chunk)])
         maps.append((corrected, *est.parameter_maps()))
-    for other in maps[1:]:  # 1/count multiplied instead of divided: 1-ulp differences
+    assert np.abs(maps[0][2]).max() > 0.05  # the offsets were estimated
+    for other in maps[1:]:  # the image kernel multiplies by 1/count instead of dividing: 1-ulp differences
         for a, b in zip(maps[0], other):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
