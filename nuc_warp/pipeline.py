@@ -147,27 +147,63 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
             put(exc)
 
     reader = threading.Thread(target=read_loop, name="nuc-warp-reader", daemon=True)
-    out_ring = [host_buffer() for _ in range(depth + 1)]
-    pending = [[] for _ in out_ring]
-    dev_in = wp.empty(size, dtype=wp.float32, device=dev) if cuda else None
+    rows_max = chunk_frames * batch * height
+    out_ring = [_HostSlot(size, rows_max, dev) for _ in range(depth + 1)]
+    # CUDA: two chunks in flight on the device, each with its own buffers and graph
+    dev_slots = [_DeviceSlot(size, rows_max, dev, raw) for _ in range(2)] if cuda else [None]
     if raw:
-        dev_counts = wp.empty(size, dtype=raw, device=dev)
         inv_scales = wp.array([1.0 / r.full_scale for r in readers], dtype=wp.float32, device=dev)
-    dev_out = wp.empty(size, dtype=wp.float32, device=dev) if cuda else None
-    sums_raw = wp.empty(3 * chunk_frames * batch * height, dtype=wp.float64, device=dev)
-    sums_corr = wp.empty_like(sums_raw)
-    graph = None
-    slot = 0
+    compute = wp.get_stream(dev) if cuda else None
+    h2d = wp.Stream(dev) if cuda else None
+    d2h = wp.Stream(dev) if cuda else None
+    in_flight = []  # (job, input buffer, host slot) whose results are on their way to the host
 
-    def step(frames, corrected):
+    def step(frames, corrected, sums):
         if estimator.lookahead:
             estimator.correct(frames, corrected)
         else:
             estimator.process(frames, corrected)
-        launch_roughness(frames, height, width, sums_raw)
-        launch_roughness(corrected, height, width, sums_corr)
+        launch_roughness(frames, height, width, sums.sums_raw)
+        launch_roughness(corrected, height, width, sums.sums_corr)
+
+    def upload(ds, buf, count):
+        """Queue the chunk's host-to-device copy (and normalisation) so that the
+        compute stream may use ``ds.frames``; returns the frames and output views."""
+        if not cuda:
+            return buf[:count], None
+        h2d.wait_event(ds.computed)  # the chunk that used ds before has been computed
+        wp.copy(ds.counts if raw else ds.frames, buf, count=count, stream=h2d)
+        h2d.record_event(ds.uploaded)
+        compute.wait_event(ds.uploaded)
+        compute.wait_event(ds.downloaded)  # ds.out is free again
+        if raw:
+            wp.launch(parameter_kernels.normalise_counts, count,
+                      inputs=[ds.counts, height * width, batch, inv_scales], outputs=[ds.frames], device=dev,
+                      stream=compute)
+        return ds.frames[:count], ds.out[:count]
+
+    def deliver(job, buf, hs):
+        """Wait for a chunk's results on the host and hand them to on_chunk."""
+        if cuda:
+            wp.synchronize_event(hs.ready)
+        free_in.put(buf)
+        n = job.stop - job.start
+        rows = n * batch * height
+        rough_raw = roughness_from_sums(hs.sums_raw.numpy()[: 3 * rows], height).reshape(n, batch)
+        rough_corr = roughness_from_sums(hs.sums_corr.numpy()[: 3 * rows], height).reshape(n, batch)
+        host = hs.out.numpy()[: n * n_pix].reshape(n, batch, height, width)
+        if rescale and not cuda:
+            host *= scales[None, :, None, None]
+        hs.pending = list(on_chunk(job.start, host, rough_raw, rough_corr))
+
+    def drain():
+        while in_flight:
+            deliver(*in_flight.pop(0))
+        if cuda:
+            wp.synchronize_device(dev)
 
     reader.start()
+    chunk = 0
     try:
         while True:
             item = ready.get()
@@ -177,62 +213,95 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
                 raise item
             job, buf = item
             if job.kind == "finish":
+                drain()
                 estimator.finish()
                 continue
             n = job.stop - job.start
             count = n * n_pix
-            _wait(pending[slot])
-            out = out_ring[slot]
-            if raw:
-                wp.copy(dev_counts, buf, count=count)
-                wp.launch(parameter_kernels.normalise_counts, count,
-                          inputs=[dev_counts, height * width, batch, inv_scales], outputs=[dev_in], device=dev)
-                frames, corrected = dev_in[:count], dev_out[:count]
-            elif cuda:
-                wp.copy(dev_in, buf, count=count)
-                frames, corrected = dev_in[:count], dev_out[:count]
-            else:
-                frames, corrected = buf[:count], out[:count]
+            ds = dev_slots[chunk % len(dev_slots)]
+            hs = out_ring[chunk % len(out_ring)]
+            chunk += 1
             if job.kind == "accumulate":
+                drain()
+                frames, _ = upload(ds, buf, count)
                 estimator.accumulate(frames)
-                wp.synchronize_device(dev)
+                if cuda:
+                    wp.synchronize_device(dev)
                 free_in.put(buf)
                 continue
+            _wait(hs.pending)  # the host slot's frames have been written
+            frames, corrected = upload(ds, buf, count)
+            if not cuda:  # the estimator works in the host slot's buffers
+                corrected, ds = hs.out[:count], hs
             if cuda and use_graphs and n == chunk_frames and estimator.graph_safe(n):
-                if graph is None:
-                    with wp.ScopedCapture(device=dev) as capture:
-                        step(frames, corrected)
-                    graph = capture.graph
+                if ds.graph is None:
+                    with wp.ScopedCapture(device=dev, stream=compute) as capture:
+                        step(frames, corrected, ds)
+                    ds.graph = capture.graph
                 else:
                     estimator.frames_seen += n  # the replay does what the capture recorded
-                wp.capture_launch(graph)
+                wp.capture_launch(ds.graph, stream=compute)
             else:
-                step(frames, corrected)
-            if cuda and rescale:
-                wp.launch(parameter_kernels.scale_images, count,
-                          inputs=[corrected, height * width, batch, scale_dev], device=dev)
+                step(frames, corrected, ds)
             if cuda:
-                wp.copy(out, corrected, count=count)
-            wp.synchronize_device(dev)
-            free_in.put(buf)
-            rows = n * batch * height
-            rough_raw = roughness_from_sums(sums_raw.numpy()[: 3 * rows], height).reshape(n, batch)
-            rough_corr = roughness_from_sums(sums_corr.numpy()[: 3 * rows], height).reshape(n, batch)
-            host = out.numpy()[:count].reshape(n, batch, height, width)
-            if rescale and not cuda:
-                host *= scales[None, :, None, None]
-            pending[slot] = list(on_chunk(job.start, host, rough_raw, rough_corr))
-            slot = (slot + 1) % len(out_ring)
-        for futures in pending:
-            _wait(futures)
+                if rescale:
+                    wp.launch(parameter_kernels.scale_images, count,
+                              inputs=[corrected, height * width, batch, scale_dev], device=dev, stream=compute)
+                compute.record_event(ds.computed)
+                d2h.wait_event(ds.computed)
+                wp.copy(hs.out, corrected, count=count, stream=d2h)
+                rows = n * batch * height
+                wp.copy(hs.sums_raw, ds.sums_raw, count=3 * rows, stream=d2h)
+                wp.copy(hs.sums_corr, ds.sums_corr, count=3 * rows, stream=d2h)
+                d2h.record_event(ds.downloaded)
+                d2h.record_event(hs.ready)
+                # while the device works on this chunk, the previous one goes to the writers
+                if in_flight:
+                    deliver(*in_flight.pop(0))
+                in_flight.append((job, buf, hs))
+            else:
+                deliver(job, buf, hs)
+        drain()
+        for hs in out_ring:
+            _wait(hs.pending)
     except BaseException:
-        for futures in pending:
-            for f in futures:
+        for hs in out_ring:
+            for f in hs.pending:
                 f.cancel()
         raise
     finally:
         stop.set()
         reader.join()
+        if cuda:
+            wp.synchronize_device(dev)  # no copy may still target a buffer being freed
+
+
+class _HostSlot:
+    """Host side of one chunk on its way to the writers: the corrected frames
+    (pinned on CUDA), the roughness sums, and the pending writes."""
+
+    def __init__(self, size, rows, dev):
+        cuda = dev.is_cuda
+        self.out = wp.empty(size, dtype=wp.float32, device="cpu", pinned=cuda)
+        self.sums_raw = wp.empty(3 * rows, dtype=wp.float64, device="cpu", pinned=cuda)
+        self.sums_corr = wp.empty_like(self.sums_raw)
+        self.pending = []
+        self.graph = None  # (CPU: the slot doubles as the device slot)
+        self.ready = wp.Event(dev) if cuda else None  # its results have reached the host
+
+
+class _DeviceSlot:
+    """Device buffers of one chunk in flight, its CUDA graph, and the events
+    that order the copy streams and the compute stream around it."""
+
+    def __init__(self, size, rows, dev, raw):
+        self.frames = wp.empty(size, dtype=wp.float32, device=dev)
+        self.counts = wp.empty(size, dtype=raw, device=dev) if raw else None
+        self.out = wp.empty(size, dtype=wp.float32, device=dev)
+        self.sums_raw = wp.empty(3 * rows, dtype=wp.float64, device=dev)
+        self.sums_corr = wp.empty_like(self.sums_raw)
+        self.graph = None
+        self.uploaded, self.computed, self.downloaded = wp.Event(dev), wp.Event(dev), wp.Event(dev)
 
 
 def _wait(futures) -> None:
