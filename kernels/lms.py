@@ -561,3 +561,199 @@ def update_lms_3x3_strips(
     lms_strips_cpp(frames, frame_offset, gain_in, offset_in, height, width, cross, step, adaptive, rows_per_thread,
                    wp.tid(), gain_out, offset_out, corrected)
 
+
+
+# Temporal blocking: several frames per launch. A block owns a tile of
+# TILE_H x TILE_W output pixels and keeps g, o (double-buffered) and the raw
+# frame for the tile plus a halo of MAX_FRAMES pixels in shared memory. Each
+# frame's step is computed over the whole region; wrong values start at the
+# region's edge (its outer neighbours are treated as missing) and move inwards
+# one pixel per frame, so after at most MAX_FRAMES frames the tile is still
+# exact. Per frame the launch moves the raw frame in and the corrected frame
+# out (8 bytes/pixel, plus the halo's raw values, mostly from L2) and the state
+# once per launch. On CUDA a block of FRAMES_THREADS threads shares the tile
+# (each thread slides the 3x3 window down a column segment); on the CPU one
+# thread per tile runs every lane in turn, with the same arithmetic.
+LMS_FRAMES_CPP = r"""
+    constexpr int NT = 256, RW = 64, RH = 36, FM = 4, TW = RW - 2 * FM, TH = RH - 2 * FM, SEG = RH / 4;
+    constexpr int CELLS = RW * RH;
+#if defined(__CUDA_ARCH__)
+    __shared__ float sg[2][CELLS], so[2][CELLS], sy[CELLS];
+    const long tile = thread / NT;
+    const int lane_first = (int)(thread % NT), lane_end = lane_first + 1;
+#define NUC_LMS_BARRIER() __syncthreads()
+#else
+    float sg[2][CELLS], so[2][CELLS], sy[CELLS];
+    const long tile = thread;
+    const int lane_first = 0, lane_end = NT;
+#define NUC_LMS_BARRIER()
+#endif
+    const int W = width, H = height;
+    const long n_pix = gain_in.shape[0];
+    const int tiles_x = (W + TW - 1) / TW, tiles_y = (H + TH - 1) / TH;
+    const long img = (tile / (tiles_x * tiles_y)) * (long)H * W;
+    const int t_in_img = (int)(tile % (tiles_x * tiles_y));
+    const int ci0 = (t_in_img / tiles_x) * TH, cj0 = (t_in_img % tiles_x) * TW;
+    const int ri0 = ci0 - FM, rj0 = cj0 - FM;  // image position of region cell (0, 0)
+    const int ci1 = ci0 + TH < H ? ci0 + TH : H, cj1 = cj0 + TW < W ? cj0 + TW : W;
+    auto inside = [&](int r, int c) {
+        const int i = ri0 + r, j = rj0 + c;
+        return r >= 0 && r < RH && c >= 0 && c < RW && i >= 0 && i < H && j >= 0 && j < W;
+    };
+    auto load_frame = [&](int t) {  // the raw frame t of the launch into sy
+        const float* __restrict Y = frames.data + frame_offset + (long)t * n_pix + img;
+        for (int lane = lane_first; lane < lane_end; ++lane)
+            for (int k = lane; k < CELLS; k += NT) {
+                const int r = k / RW, c = k - r * RW;
+                sy[k] = inside(r, c) ? Y[(long)(ri0 + r) * W + rj0 + c] : 0.0f;
+            }
+    };
+    for (int lane = lane_first; lane < lane_end; ++lane)
+        for (int k = lane; k < CELLS; k += NT) {
+            const int r = k / RW, c = k - r * RW;
+            const bool in = inside(r, c);
+            const long p = img + (long)(ri0 + r) * W + rj0 + c;
+            sg[0][k] = in ? gain_in.data[p] : 0.0f;
+            so[0][k] = in ? offset_in.data[p] : 0.0f;
+        }
+    load_frame(0);
+    NUC_LMS_BARRIER();
+    int cur = 0;
+    for (int t = 0; t < num_frames; ++t) {
+        float* __restrict xo = corrected.data + frame_offset + (long)t * n_pix + img;
+        for (int lane = lane_first; lane < lane_end; ++lane) {
+            const int c = lane % RW, r0 = (lane / RW) * SEG;
+            // the window's rows (up, centre, down) x columns (c-1, c, c+1): x, y, weight
+            float xw[3][3], yw[3][3], ww[3][3];
+            auto load_row = [&](int slot, int r) {
+#pragma unroll
+                for (int d = 0; d < 3; ++d) {
+                    const int cc = c + d - 1;
+                    if (inside(r, cc)) {
+                        const int k = r * RW + cc;
+                        yw[slot][d] = sy[k];
+                        xw[slot][d] = sg[cur][k] * sy[k] + so[cur][k];
+                        ww[slot][d] = 1.0f;
+                    } else {
+                        yw[slot][d] = 0.0f;
+                        xw[slot][d] = 0.0f;
+                        ww[slot][d] = 0.0f;
+                    }
+                }
+            };
+            load_row(0, r0 - 1);
+            load_row(1, r0);
+            for (int r = r0; r < r0 + SEG; ++r) {
+                load_row(2, r + 1);
+                if (ww[1][1] != 0.0f) {
+                    float total, count, sy_ = 0.0f, syy = 0.0f, n = 1.0f;
+                    if (cross) {
+                        total = xw[1][0] + xw[1][2] + xw[0][1] + xw[2][1];
+                        count = ww[1][0] + ww[1][2] + ww[0][1] + ww[2][1];
+                        if (adaptive) {
+                            sy_ = yw[1][0] + yw[1][1] + yw[1][2] + yw[0][1] + yw[2][1];
+                            syy = yw[1][0] * yw[1][0] + yw[1][1] * yw[1][1] + yw[1][2] * yw[1][2]
+                                + yw[0][1] * yw[0][1] + yw[2][1] * yw[2][1];
+                            n = count + 1.0f;
+                        }
+                    } else {
+                        total = 0.0f;
+                        count = 0.0f;
+#pragma unroll
+                        for (int a = 0; a < 3; ++a)
+#pragma unroll
+                            for (int d = 0; d < 3; ++d) {
+                                total += xw[a][d];
+                                count += ww[a][d];
+                                sy_ += yw[a][d];
+                                syy += yw[a][d] * yw[a][d];
+                            }
+                        n = count;
+                    }
+                    float eta = step;
+                    if (adaptive) {
+                        const float mean = sy_ / n;
+                        const float v = syy / n - mean * mean;
+                        eta = step / (1.0f + (v > 0.0f ? v : 0.0f));
+                    }
+                    const int k = r * RW + c;
+                    const float x = xw[1][1];
+                    const float err = x - total / count;
+                    sg[1 - cur][k] = sg[cur][k] - eta * err * yw[1][1];
+                    so[1 - cur][k] = so[cur][k] - eta * err;
+                    const int i = ri0 + r, j = rj0 + c;
+                    if (i >= ci0 && i < ci1 && j >= cj0 && j < cj1) xo[(long)i * W + j] = x;
+                }
+#pragma unroll
+                for (int d = 0; d < 3; ++d) {
+                    xw[0][d] = xw[1][d]; yw[0][d] = yw[1][d]; ww[0][d] = ww[1][d];
+                    xw[1][d] = xw[2][d]; yw[1][d] = yw[2][d]; ww[1][d] = ww[2][d];
+                }
+            }
+        }
+        NUC_LMS_BARRIER();
+        if (t + 1 < num_frames) load_frame(t + 1);
+        cur = 1 - cur;
+        NUC_LMS_BARRIER();
+    }
+    for (int lane = lane_first; lane < lane_end; ++lane)
+        for (int k = lane; k < CELLS; k += NT) {
+            const int r = k / RW, c = k - r * RW;
+            const int i = ri0 + r, j = rj0 + c;
+            if (i >= ci0 && i < ci1 && j >= cj0 && j < cj1) {
+                const long p = img + (long)i * W + j;
+                gain_out.data[p] = sg[cur][k];
+                offset_out.data[p] = so[cur][k];
+            }
+        }
+#undef NUC_LMS_BARRIER
+"""
+
+FRAMES_THREADS = 256  # CUDA threads per tile of update_lms_3x3_frames (NT above)
+MAX_FRAMES = 4  # frames per launch of update_lms_3x3_frames (FM above: the halo)
+FRAMES_TILE = (28, 56)  # (TILE_H, TILE_W) = (RH - 2 FM, RW - 2 FM)
+
+
+@wp.func_native(LMS_FRAMES_CPP)
+def lms_frames_cpp(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    num_frames: int,
+    gain_in: wp.array(dtype=wp.float32),
+    offset_in: wp.array(dtype=wp.float32),
+    height: int,
+    width: int,
+    cross: int,
+    step: float,
+    adaptive: int,
+    thread: int,
+    gain_out: wp.array(dtype=wp.float32),
+    offset_out: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+): ...
+
+
+@wp.kernel
+def update_lms_3x3_frames(
+    frames: wp.array(dtype=wp.float32),
+    frame_offset: int,
+    num_frames: int,
+    gain_in: wp.array(dtype=wp.float32),
+    offset_in: wp.array(dtype=wp.float32),
+    height: int,
+    width: int,
+    cross: int,
+    step: float,
+    adaptive: int,
+    gain_out: wp.array(dtype=wp.float32),
+    offset_out: wp.array(dtype=wp.float32),
+    corrected: wp.array(dtype=wp.float32),
+):
+    """``num_frames`` (1 .. MAX_FRAMES) consecutive LMS steps in one launch,
+    temporally blocked (see LMS_FRAMES_CPP). Launch over tiles * FRAMES_THREADS
+    with block_dim FRAMES_THREADS on CUDA, over tiles on the CPU; tiles =
+    B * ceil(H / 28) * ceil(W / 56). ``frames``/``corrected``: the first
+    frame's batch at ``frame_offset``, the others after it; gain_in/offset_in:
+    the state before the first frame, gain_out/offset_out after the last."""
+    lms_frames_cpp(frames, frame_offset, num_frames, gain_in, offset_in, height, width, cross, step, adaptive,
+                   wp.tid(), gain_out, offset_out, corrected)
