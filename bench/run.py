@@ -335,25 +335,46 @@ CASES = {c.name: c for c in (LMSCase, LMSFramesCase, LMSQuadsCase, LMSOnePixelCa
 
 def end_to_end(device: str, sequences: int, frames: int, height: int, width: int, writer_threads=None) -> dict:
     """``correct_sequences`` on a batch of raw uint16 .npy files with EXR output
-    (half, zip) against writing the same EXR frames alone with the same pool."""
+    (half, zip) against writing the same EXR frames alone with the same pool.
+
+    Reports both whole-run rates and steady-state rates (between the first and
+    the last frame written: the start-up, i.e. CUDA context, module load, pinned
+    buffers and the first chunk's read and compute, is left out)."""
     import shutil
     import tempfile
+    import threading
     from concurrent.futures import ThreadPoolExecutor
 
+    from nuc_warp import exr
     from nuc_warp.correct import correct_sequences
-    from nuc_warp.exr import FrameWriter
     from nuc_warp.io import open_sequence
 
+    stamps = []
+    lock = threading.Lock()
+    original_write = exr.FrameWriter.write
+
+    def timed_write(self, index, frame):
+        path = original_write(self, index, frame)
+        with lock:
+            stamps.append(time.perf_counter())
+        return path
+
+    def steady_fps():
+        return (len(stamps) - 1) / (max(stamps) - min(stamps))
+
     work = tempfile.mkdtemp(prefix="nuc-warp-bench-")
+    exr.FrameWriter.write = timed_write
     try:
         rng = np.random.default_rng(0)
+        noise = rng.integers(0, 64, (32, height, width), dtype=np.uint16)
         paths = []
         for k in range(sequences):
             path = os.path.join(work, f"seq{k:02d}.npy")
             mm = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint16, shape=(frames, height, width))
             base = rng.integers(2000, 3000, (height, width), dtype=np.uint16)
-            for t in range(frames):
-                mm[t] = base + rng.integers(0, 64, (height, width), dtype=np.uint16)
+            for t in range(0, frames, 32):
+                n = min(32, frames - t)
+                mm[t:t + n] = base + np.roll(noise[:n], k, axis=0)
             mm.flush()
             del mm
             paths.append(path)
@@ -362,23 +383,28 @@ def end_to_end(device: str, sequences: int, frames: int, height: int, width: int
         t0 = time.perf_counter()
         correct_sequences(readers, os.path.join(work, "out"), device=device, writer_threads=threads)
         t_full = time.perf_counter() - t0
+        steady_correct = steady_fps()
         # the same EXR frames written alone (held in memory), same encoder settings and pool
-        from nuc_warp.exr import read_exr
-
-        corrected = [[read_exr(os.path.join(work, "out", f"seq{k:02d}", f"frame_{t:06d}.exr"))[0][:, :, 0]
-                      for t in range(frames)] for k in range(sequences)]
+        with ThreadPoolExecutor(threads) as pool:
+            corrected = [list(pool.map(
+                lambda t, k=k: exr.read_exr(os.path.join(work, "out", f"seq{k:02d}", f"frame_{t:06d}.exr"))[0][:, :, 0],
+                range(frames))) for k in range(sequences)]
+        stamps.clear()
         t0 = time.perf_counter()
         with ThreadPoolExecutor(threads) as pool:
             for k in range(sequences):
-                w = FrameWriter(os.path.join(work, "alone", f"s{k}"), frames)
+                w = exr.FrameWriter(os.path.join(work, "alone", f"s{k}"), frames)
                 list(pool.map(lambda t, w=w, k=k: w.write(t, corrected[k][t]), range(frames)))
         t_alone = time.perf_counter() - t0
+        steady_alone = steady_fps()
     finally:
+        exr.FrameWriter.write = original_write
         shutil.rmtree(work, ignore_errors=True)
     total = sequences * frames
     return {"case": "end_to_end", "shape": [sequences, frames, height, width], "writer_threads": threads,
             "exr_alone_fps": total / t_alone, "correct_fps": total / t_full,
-            "fraction_of_exr_rate": t_alone / t_full}
+            "fraction_of_exr_rate": t_alone / t_full, "steady_exr_alone_fps": steady_alone,
+            "steady_correct_fps": steady_correct, "steady_fraction": steady_correct / steady_alone}
 
 
 def copy_bandwidth(dev, nbytes: int = 1 << 28) -> float:
@@ -485,8 +511,9 @@ def main(argv=None):
         row = end_to_end(device, *e2e)
         report["results"].append(row)
         print(f"end_to_end {tuple(e2e)}: correct {row['correct_fps']:.1f} frames/s, EXR writing alone "
-              f"{row['exr_alone_fps']:.1f} frames/s ({row['fraction_of_exr_rate']:.0%}), "
-              f"{row['writer_threads']} writer threads", flush=True)
+              f"{row['exr_alone_fps']:.1f} frames/s ({row['fraction_of_exr_rate']:.0%}); steady state "
+              f"{row['steady_correct_fps']:.1f} vs {row['steady_exr_alone_fps']:.1f} frames/s "
+              f"({row['steady_fraction']:.0%}); {row['writer_threads']} writer threads", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)

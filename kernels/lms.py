@@ -576,7 +576,7 @@ def update_lms_3x3_strips(
 # thread per tile runs every lane in turn, with the same arithmetic.
 LMS_FRAMES_CPP = r"""
     constexpr int NT = 256, RW = 64, RH = 36, FM = 4, TW = RW - 2 * FM, TH = RH - 2 * FM, SEG = RH / 4;
-    constexpr int CELLS = RW * RH;
+    constexpr int CELLS = RW * RH;  // a multiple of NT
 #if defined(__CUDA_ARCH__)
     __shared__ float sg[2][CELLS], so[2][CELLS], sy[CELLS];
     const long tile = thread / NT;
@@ -618,9 +618,30 @@ LMS_FRAMES_CPP = r"""
         }
     load_frame(0);
     NUC_LMS_BARRIER();
+#if defined(__CUDA_ARCH__)
+    // the next frame's raw values are loaded into registers before the step
+    // and stored to shared memory after it, so the loads overlap the step
+    float next_y[CELLS / NT];
+    auto prefetch = [&](int t) {
+        const float* __restrict Y = frames.data + frame_offset + (long)t * n_pix + img;
+#pragma unroll
+        for (int m = 0; m < CELLS / NT; ++m) {
+            const int k = lane_first + m * NT, r = k / RW, c = k - r * RW;
+            next_y[m] = inside(r, c) ? Y[(long)(ri0 + r) * W + rj0 + c] : 0.0f;
+        }
+    };
+    auto store_next = [&](int) {
+#pragma unroll
+        for (int m = 0; m < CELLS / NT; ++m) sy[lane_first + m * NT] = next_y[m];
+    };
+#else
+    auto prefetch = [](int) {};
+    auto store_next = load_frame;
+#endif
     int cur = 0;
     for (int t = 0; t < num_frames; ++t) {
         float* __restrict xo = corrected.data + frame_offset + (long)t * n_pix + img;
+        if (t + 1 < num_frames) prefetch(t + 1);
         for (int lane = lane_first; lane < lane_end; ++lane) {
             const int c = lane % RW, r0 = (lane / RW) * SEG;
             // the window's rows (up, centre, down) x columns (c-1, c, c+1): x, y, weight
@@ -692,7 +713,7 @@ LMS_FRAMES_CPP = r"""
             }
         }
         NUC_LMS_BARRIER();
-        if (t + 1 < num_frames) load_frame(t + 1);
+        if (t + 1 < num_frames) store_next(t + 1);
         cur = 1 - cur;
         NUC_LMS_BARRIER();
     }

@@ -52,7 +52,7 @@ class LMSEstimator(Estimator):
         self._gain_next = wp.empty(n, dtype=wp.float32, device=self.device)
         self._offset_next = wp.empty(n, dtype=wp.float32, device=self.device)
         self.kernel = default_kernel(self.device, self.window, width)
-        self.rows_per_thread = 8  # the "strips" kernel: rows each CUDA thread slides down (bench/: lms_rows)
+        self.rows_per_thread = 4  # the "strips" kernel: rows each CUDA thread slides down (bench/ --rows-per-thread)
         self._scratch = wp.empty(4 * batch * width, dtype=wp.float32, device=self.device)  # "image" rows
 
     @property

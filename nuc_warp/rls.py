@@ -74,7 +74,7 @@ class RLSEstimator(Estimator):
         self._offset_next = wp.empty(n, dtype=wp.float32, device=dev)
         self._scratch = wp.empty(batch * width, dtype=wp.float32, device=dev)  # the "image" kernel's row
         self.kernel = default_kernel(self.device, self.window, width)
-        self.rows_per_thread = 8  # the "strips" kernel: rows each CUDA thread slides down (bench/: rls_rows)
+        self.rows_per_thread = 4  # the "strips" kernel: rows each CUDA thread slides down (bench/ --rows-per-thread)
 
     @property
     def parameters(self) -> dict:
