@@ -564,30 +564,35 @@ def update_lms_3x3_strips(
 
 
 # Temporal blocking: several frames per launch. A block owns a tile of
-# TILE_H x TILE_W output pixels and keeps g, o (double-buffered) and the raw
-# frame for the tile plus a halo of MAX_FRAMES pixels in shared memory. Each
-# frame's step is computed over the whole region; wrong values start at the
-# region's edge (its outer neighbours are treated as missing) and move inwards
-# one pixel per frame, so after at most MAX_FRAMES frames the tile is still
-# exact. Per frame the launch moves the raw frame in and the corrected frame
-# out (8 bytes/pixel, plus the halo's raw values, mostly from L2) and the state
-# once per launch. On CUDA a block of FRAMES_THREADS threads shares the tile
-# (each thread slides the 3x3 window down a column segment); on the CPU one
-# thread per tile runs every lane in turn, with the same arithmetic.
+# TILE_H x TILE_W output pixels and keeps g, o and the raw frame for the tile
+# plus a halo of MAX_FRAMES pixels in shared memory. Each frame's step is
+# computed over the whole region; wrong values start at the region's edge (its
+# outer neighbours are treated as missing) and move inwards one pixel per
+# frame, so after at most MAX_FRAMES frames the tile is still exact. Per frame
+# the launch moves the raw frame in and the corrected frame out (8 bytes/pixel,
+# plus the halo's raw values, mostly from L2) and the state once per launch.
+# On CUDA a block of FRAMES_THREADS threads shares the tile: each thread slides
+# the 3x3 window down a 5-row segment of one column, keeps the new state in
+# registers until the block has finished the frame, and loads its cells of the
+# next frame during the step. On the CPU one thread per tile runs every lane in
+# turn (per-lane "registers" become arrays), with the same arithmetic.
 LMS_FRAMES_CPP = r"""
-    constexpr int NT = 256, RW = 64, RH = 36, FM = 4, TW = RW - 2 * FM, TH = RH - 2 * FM, SEG = RH / 4;
-    constexpr int CELLS = RW * RH;  // a multiple of NT
+    constexpr int NT = 512, RW = 64, RH = 40, FM = 4, TW = RW - 2 * FM, TH = RH - 2 * FM;
+    constexpr int SEG = RH / (NT / RW);  // rows per lane: NT / RW lanes share a column
 #if defined(__CUDA_ARCH__)
-    __shared__ float sg[2][CELLS], so[2][CELLS], sy[CELLS];
+    constexpr int LANES = 1;  // lanes run by this thread
+    __shared__ float sg[RW * RH], so[RW * RH], sy[RW * RH];
     const long tile = thread / NT;
-    const int lane_first = (int)(thread % NT), lane_end = lane_first + 1;
+    const int lane_first = (int)(thread % NT);
 #define NUC_LMS_BARRIER() __syncthreads()
 #else
-    float sg[2][CELLS], so[2][CELLS], sy[CELLS];
+    constexpr int LANES = NT;
+    float sg[RW * RH], so[RW * RH], sy[RW * RH];
     const long tile = thread;
-    const int lane_first = 0, lane_end = NT;
+    const int lane_first = 0;
 #define NUC_LMS_BARRIER()
 #endif
+    float new_g[LANES][SEG], new_o[LANES][SEG], next_y[LANES][SEG];
     const int W = width, H = height;
     const long n_pix = gain_in.shape[0];
     const int tiles_x = (W + TW - 1) / TW, tiles_y = (H + TH - 1) / TH;
@@ -600,72 +605,57 @@ LMS_FRAMES_CPP = r"""
         const int i = ri0 + r, j = rj0 + c;
         return r >= 0 && r < RH && c >= 0 && c < RW && i >= 0 && i < H && j >= 0 && j < W;
     };
-    auto load_frame = [&](int t) {  // the raw frame t of the launch into sy
-        const float* __restrict Y = frames.data + frame_offset + (long)t * n_pix + img;
-        for (int lane = lane_first; lane < lane_end; ++lane)
-            for (int k = lane; k < CELLS; k += NT) {
-                const int r = k / RW, c = k - r * RW;
-                sy[k] = inside(r, c) ? Y[(long)(ri0 + r) * W + rj0 + c] : 0.0f;
-            }
+    auto in_core = [&](int r, int c) {
+        const int i = ri0 + r, j = rj0 + c;
+        return i >= ci0 && i < ci1 && j >= cj0 && j < cj1;
     };
-    for (int lane = lane_first; lane < lane_end; ++lane)
-        for (int k = lane; k < CELLS; k += NT) {
-            const int r = k / RW, c = k - r * RW;
-            const bool in = inside(r, c);
-            const long p = img + (long)(ri0 + r) * W + rj0 + c;
-            sg[0][k] = in ? gain_in.data[p] : 0.0f;
-            so[0][k] = in ? offset_in.data[p] : 0.0f;
+    auto at = [&](int r, int c) { return img + (long)(ri0 + r) * W + rj0 + c; };
+    // a lane's cells: column lane % RW, rows r0 .. r0 + SEG - 1 (coalesced across a warp)
+#define NUC_LMS_LANES for (int L = 0; L < LANES; ++L)
+#define NUC_LMS_CELLS const int lane = lane_first + L, c = lane % RW, r0 = (lane / RW) * SEG;     for (int s = 0; s < SEG; ++s)
+    auto prefetch = [&](int t) {  // raw frame t of the launch, the lane's cells
+        const float* __restrict Y = frames.data + frame_offset + (long)t * n_pix;
+        NUC_LMS_LANES {
+            NUC_LMS_CELLS next_y[L][s] = inside(r0 + s, c) ? Y[at(r0 + s, c)] : 0.0f;
         }
-    load_frame(0);
+    };
+    prefetch(0);
+    NUC_LMS_LANES {
+        NUC_LMS_CELLS {
+            const int k = (r0 + s) * RW + c;
+            const bool in = inside(r0 + s, c);
+            sg[k] = in ? gain_in.data[at(r0 + s, c)] : 0.0f;
+            so[k] = in ? offset_in.data[at(r0 + s, c)] : 0.0f;
+            sy[k] = next_y[L][s];
+        }
+    }
     NUC_LMS_BARRIER();
-#if defined(__CUDA_ARCH__)
-    // the next frame's raw values are loaded into registers before the step
-    // and stored to shared memory after it, so the loads overlap the step
-    float next_y[CELLS / NT];
-    auto prefetch = [&](int t) {
-        const float* __restrict Y = frames.data + frame_offset + (long)t * n_pix + img;
-#pragma unroll
-        for (int m = 0; m < CELLS / NT; ++m) {
-            const int k = lane_first + m * NT, r = k / RW, c = k - r * RW;
-            next_y[m] = inside(r, c) ? Y[(long)(ri0 + r) * W + rj0 + c] : 0.0f;
-        }
-    };
-    auto store_next = [&](int) {
-#pragma unroll
-        for (int m = 0; m < CELLS / NT; ++m) sy[lane_first + m * NT] = next_y[m];
-    };
-#else
-    auto prefetch = [](int) {};
-    auto store_next = load_frame;
-#endif
-    int cur = 0;
     for (int t = 0; t < num_frames; ++t) {
-        float* __restrict xo = corrected.data + frame_offset + (long)t * n_pix + img;
+        float* __restrict xo = corrected.data + frame_offset + (long)t * n_pix;
         if (t + 1 < num_frames) prefetch(t + 1);
-        for (int lane = lane_first; lane < lane_end; ++lane) {
-            const int c = lane % RW, r0 = (lane / RW) * SEG;
+        NUC_LMS_LANES {
+            const int lane = lane_first + L, c = lane % RW, r0 = (lane / RW) * SEG;
             // the window's rows (up, centre, down) x columns (c-1, c, c+1): x, y, weight
             float xw[3][3], yw[3][3], ww[3][3];
             auto load_row = [&](int slot, int r) {
 #pragma unroll
                 for (int d = 0; d < 3; ++d) {
                     const int cc = c + d - 1;
-                    if (inside(r, cc)) {
-                        const int k = r * RW + cc;
-                        yw[slot][d] = sy[k];
-                        xw[slot][d] = sg[cur][k] * sy[k] + so[cur][k];
-                        ww[slot][d] = 1.0f;
-                    } else {
-                        yw[slot][d] = 0.0f;
-                        xw[slot][d] = 0.0f;
-                        ww[slot][d] = 0.0f;
-                    }
+                    const bool in = inside(r, cc);
+                    const int k = in ? r * RW + cc : 0;
+                    yw[slot][d] = in ? sy[k] : 0.0f;
+                    xw[slot][d] = in ? sg[k] * sy[k] + so[k] : 0.0f;
+                    ww[slot][d] = in ? 1.0f : 0.0f;
                 }
             };
             load_row(0, r0 - 1);
             load_row(1, r0);
-            for (int r = r0; r < r0 + SEG; ++r) {
+#pragma unroll
+            for (int s = 0; s < SEG; ++s) {
+                const int r = r0 + s;
                 load_row(2, r + 1);
+                new_g[L][s] = 0.0f;
+                new_o[L][s] = 0.0f;
                 if (ww[1][1] != 0.0f) {
                     float total, count, sy_ = 0.0f, syy = 0.0f, n = 1.0f;
                     if (cross) {
@@ -700,10 +690,9 @@ LMS_FRAMES_CPP = r"""
                     const int k = r * RW + c;
                     const float x = xw[1][1];
                     const float err = x - total / count;
-                    sg[1 - cur][k] = sg[cur][k] - eta * err * yw[1][1];
-                    so[1 - cur][k] = so[cur][k] - eta * err;
-                    const int i = ri0 + r, j = rj0 + c;
-                    if (i >= ci0 && i < ci1 && j >= cj0 && j < cj1) xo[(long)i * W + j] = x;
+                    new_g[L][s] = sg[k] - eta * err * yw[1][1];
+                    new_o[L][s] = so[k] - eta * err;
+                    if (in_core(r, c)) xo[at(r, c)] = x;
                 }
 #pragma unroll
                 for (int d = 0; d < 3; ++d) {
@@ -712,27 +701,34 @@ LMS_FRAMES_CPP = r"""
                 }
             }
         }
-        NUC_LMS_BARRIER();
-        if (t + 1 < num_frames) store_next(t + 1);
-        cur = 1 - cur;
-        NUC_LMS_BARRIER();
-    }
-    for (int lane = lane_first; lane < lane_end; ++lane)
-        for (int k = lane; k < CELLS; k += NT) {
-            const int r = k / RW, c = k - r * RW;
-            const int i = ri0 + r, j = rj0 + c;
-            if (i >= ci0 && i < ci1 && j >= cj0 && j < cj1) {
-                const long p = img + (long)i * W + j;
-                gain_out.data[p] = sg[cur][k];
-                offset_out.data[p] = so[cur][k];
+        NUC_LMS_BARRIER();  // every lane has read the frame's state
+        NUC_LMS_LANES {
+            NUC_LMS_CELLS {
+                const int k = (r0 + s) * RW + c;
+                sg[k] = new_g[L][s];
+                so[k] = new_o[L][s];
+                sy[k] = next_y[L][s];
             }
         }
+        NUC_LMS_BARRIER();
+    }
+    NUC_LMS_LANES {  // a lane stores the cells it wrote itself: no barrier needed
+        NUC_LMS_CELLS {
+            if (in_core(r0 + s, c)) {
+                const int k = (r0 + s) * RW + c;
+                gain_out.data[at(r0 + s, c)] = sg[k];
+                offset_out.data[at(r0 + s, c)] = so[k];
+            }
+        }
+    }
 #undef NUC_LMS_BARRIER
+#undef NUC_LMS_LANES
+#undef NUC_LMS_CELLS
 """
 
-FRAMES_THREADS = 256  # CUDA threads per tile of update_lms_3x3_frames (NT above)
+FRAMES_THREADS = 512  # CUDA threads per tile of update_lms_3x3_frames (NT above)
 MAX_FRAMES = 4  # frames per launch of update_lms_3x3_frames (FM above: the halo)
-FRAMES_TILE = (28, 56)  # (TILE_H, TILE_W) = (RH - 2 FM, RW - 2 FM)
+FRAMES_TILE = (32, 56)  # (TILE_H, TILE_W) = (RH - 2 FM, RW - 2 FM)
 
 
 @wp.func_native(LMS_FRAMES_CPP)
@@ -773,7 +769,7 @@ def update_lms_3x3_frames(
     """``num_frames`` (1 .. MAX_FRAMES) consecutive LMS steps in one launch,
     temporally blocked (see LMS_FRAMES_CPP). Launch over tiles * FRAMES_THREADS
     with block_dim FRAMES_THREADS on CUDA, over tiles on the CPU; tiles =
-    B * ceil(H / 28) * ceil(W / 56). ``frames``/``corrected``: the first
+    B * ceil(H / 32) * ceil(W / 56). ``frames``/``corrected``: the first
     frame's batch at ``frame_offset``, the others after it; gain_in/offset_in:
     the state before the first frame, gain_out/offset_out after the last."""
     lms_frames_cpp(frames, frame_offset, num_frames, gain_in, offset_in, height, width, cross, step, adaptive,

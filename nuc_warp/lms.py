@@ -5,7 +5,7 @@ from __future__ import annotations
 import warp as wp
 
 from .errors import InputError
-from .estimator import Estimator, strips_fit
+from .estimator import Estimator, strip_rows, strips_fit
 from .kernels import lms as lms_kernels
 
 NEIGHBOURHOODS = ("box", "cross")
@@ -52,7 +52,7 @@ class LMSEstimator(Estimator):
         self._gain_next = wp.empty(n, dtype=wp.float32, device=self.device)
         self._offset_next = wp.empty(n, dtype=wp.float32, device=self.device)
         self.kernel = default_kernel(self.device, self.window, width)
-        self.rows_per_thread = 4  # the "strips" kernel: rows each CUDA thread slides down (bench/ --rows-per-thread)
+        self.rows_per_thread = strip_rows(self.num_pixels)  # the "strips" kernel: rows per CUDA thread
         self._scratch = wp.empty(4 * batch * width, dtype=wp.float32, device=self.device)  # "image" rows
 
     @property

@@ -6,7 +6,7 @@ import numpy as np
 import warp as wp
 
 from .errors import InputError
-from .estimator import Estimator, strips_fit
+from .estimator import Estimator, strip_rows, strips_fit
 from .kernels import rls as rls_kernels
 
 FILTERS = ("box", "gaussian")
@@ -74,7 +74,7 @@ class RLSEstimator(Estimator):
         self._offset_next = wp.empty(n, dtype=wp.float32, device=dev)
         self._scratch = wp.empty(batch * width, dtype=wp.float32, device=dev)  # the "image" kernel's row
         self.kernel = default_kernel(self.device, self.window, width)
-        self.rows_per_thread = 4  # the "strips" kernel: rows each CUDA thread slides down (bench/ --rows-per-thread)
+        self.rows_per_thread = strip_rows(self.num_pixels)  # the "strips" kernel: rows per CUDA thread
 
     @property
     def parameters(self) -> dict:

@@ -78,7 +78,7 @@ def test_strips_kernel_at_any_strip_height(device, rng, shape, rows_per_thread, 
 
 @pytest.mark.parametrize("neighbourhood,adaptive", [("box", False), ("cross", True), ("box", True)])
 def test_temporally_blocked_kernel_across_tiles(device, rng, neighbourhood, adaptive):
-    """Several 28 x 56 tiles (halos between them and partial tiles at the
+    """Several 32 x 56 tiles (halos between them and partial tiles at the
     edges), 11 frames in launches of 3, 3, 3, 2 frames, then single steps."""
     frames = rng.uniform(0.1, 0.9, (13, 2, 61, 120)).astype(np.float32)
     est = LMSEstimator(2, 61, 120, device, step=0.2, neighbourhood=neighbourhood, adaptive=adaptive)
