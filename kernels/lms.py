@@ -731,46 +731,59 @@ MAX_FRAMES = 4  # frames per launch of update_lms_3x3_frames (FM above: the halo
 FRAMES_TILE = (32, 56)  # (TILE_H, TILE_W) = (RH - 2 FM, RW - 2 FM)
 
 
-@wp.func_native(LMS_FRAMES_CPP)
-def lms_frames_cpp(
-    frames: wp.array(dtype=wp.float32),
-    frame_offset: int,
-    num_frames: int,
-    gain_in: wp.array(dtype=wp.float32),
-    offset_in: wp.array(dtype=wp.float32),
-    height: int,
-    width: int,
-    cross: int,
-    step: float,
-    adaptive: int,
-    thread: int,
-    gain_out: wp.array(dtype=wp.float32),
-    offset_out: wp.array(dtype=wp.float32),
-    corrected: wp.array(dtype=wp.float32),
-): ...
+def _frames_kernel(cross: bool, adaptive: bool):
+    """The temporally blocked kernel for one window kind, compiled with
+    ``cross`` and ``adaptive`` as constants: the unused parts of the window
+    (e.g. the raw values for the variance) then take no registers, which sets
+    how many blocks fit on a multiprocessor."""
+    tag = ("cross" if cross else "box") + ("_adaptive" if adaptive else "")
+    snippet = (f"    constexpr bool CROSS = {str(cross).lower()}, ADAPTIVE = {str(adaptive).lower()};\n"
+               + LMS_FRAMES_CPP.replace("if (cross)", "if (CROSS)").replace("if (adaptive)", "if (ADAPTIVE)"))
+
+    def native(
+        frames: wp.array(dtype=wp.float32),
+        frame_offset: int,
+        num_frames: int,
+        gain_in: wp.array(dtype=wp.float32),
+        offset_in: wp.array(dtype=wp.float32),
+        height: int,
+        width: int,
+        step: float,
+        thread: int,
+        gain_out: wp.array(dtype=wp.float32),
+        offset_out: wp.array(dtype=wp.float32),
+        corrected: wp.array(dtype=wp.float32),
+    ): ...
+
+    native.__name__ = native.__qualname__ = f"lms_frames_{tag}_cpp"
+    native = wp.func_native(snippet)(native)
+
+    def update_lms_3x3_frames(
+        frames: wp.array(dtype=wp.float32),
+        frame_offset: int,
+        num_frames: int,
+        gain_in: wp.array(dtype=wp.float32),
+        offset_in: wp.array(dtype=wp.float32),
+        height: int,
+        width: int,
+        step: float,
+        gain_out: wp.array(dtype=wp.float32),
+        offset_out: wp.array(dtype=wp.float32),
+        corrected: wp.array(dtype=wp.float32),
+    ):
+        """``num_frames`` (1 .. MAX_FRAMES) consecutive LMS steps in one
+        launch, temporally blocked (see LMS_FRAMES_CPP). Launch over
+        tiles * FRAMES_THREADS with block_dim FRAMES_THREADS on CUDA, over
+        tiles on the CPU; tiles = B * ceil(H / 32) * ceil(W / 56).
+        ``frames``/``corrected``: the first frame's batch at ``frame_offset``,
+        the others after it; gain_in/offset_in: the state before the first
+        frame, gain_out/offset_out after the last."""
+        native(frames, frame_offset, num_frames, gain_in, offset_in, height, width, step, wp.tid(), gain_out,
+               offset_out, corrected)
+
+    return wp.kernel(update_lms_3x3_frames, name=f"update_lms_3x3_frames_{tag}")
 
 
-@wp.kernel
-def update_lms_3x3_frames(
-    frames: wp.array(dtype=wp.float32),
-    frame_offset: int,
-    num_frames: int,
-    gain_in: wp.array(dtype=wp.float32),
-    offset_in: wp.array(dtype=wp.float32),
-    height: int,
-    width: int,
-    cross: int,
-    step: float,
-    adaptive: int,
-    gain_out: wp.array(dtype=wp.float32),
-    offset_out: wp.array(dtype=wp.float32),
-    corrected: wp.array(dtype=wp.float32),
-):
-    """``num_frames`` (1 .. MAX_FRAMES) consecutive LMS steps in one launch,
-    temporally blocked (see LMS_FRAMES_CPP). Launch over tiles * FRAMES_THREADS
-    with block_dim FRAMES_THREADS on CUDA, over tiles on the CPU; tiles =
-    B * ceil(H / 32) * ceil(W / 56). ``frames``/``corrected``: the first
-    frame's batch at ``frame_offset``, the others after it; gain_in/offset_in:
-    the state before the first frame, gain_out/offset_out after the last."""
-    lms_frames_cpp(frames, frame_offset, num_frames, gain_in, offset_in, height, width, cross, step, adaptive,
-                   wp.tid(), gain_out, offset_out, corrected)
+# (cross, adaptive) -> the temporally blocked LMS kernel
+FRAMES_KERNELS = {(cross, adaptive): _frames_kernel(cross, adaptive) for cross in (False, True)
+                  for adaptive in (False, True)}

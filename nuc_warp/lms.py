@@ -95,9 +95,10 @@ class LMSEstimator(Estimator):
         tile_h, tile_w = lms_kernels.FRAMES_TILE
         tiles = self.batch * (-(-self.height // tile_h)) * (-(-self.width // tile_w))
         threads = lms_kernels.FRAMES_THREADS if self.device.is_cuda else 1
-        wp.launch(lms_kernels.update_lms_3x3_frames, tiles * threads,
+        kernel = lms_kernels.FRAMES_KERNELS[(self.neighbourhood == "cross", self.adaptive)]
+        wp.launch(kernel, tiles * threads,
                   inputs=[frames, frame_offset, num_frames, self.gain, self.offset, self.height, self.width,
-                          int(self.neighbourhood == "cross"), self.step_size, int(self.adaptive)],
+                          self.step_size],
                   outputs=[self._gain_next, self._offset_next, corrected], device=self.device,
                   block_dim=lms_kernels.FRAMES_THREADS if self.device.is_cuda else 256)
         self.gain, self._gain_next = self._gain_next, self.gain
