@@ -104,26 +104,6 @@ class LMSCase(Case):
         return g - 0.05 * err * y, o - 0.05 * err, x
 
 
-class LMSFramesCase(LMSCase):
-    """LMS temporally blocked: 8 frames per call in 2 launches of 4 frames,
-    the state kept on chip across the 4 frames of a launch. The bandwidth
-    figures count the per-frame step's 24 bytes/pixel, so a fraction of the
-    copy rate above 1 means the per-frame roofline is beaten."""
-
-    name = "lms_frames"
-    frames_per_call = 8
-
-    def __init__(self, device, batch, height, width, rng):
-        super().__init__(device, batch, height, width, rng)
-        self.est.kernel = "frames"
-        chunk = rng.uniform(0.2, 0.8, (self.frames_per_call, *self.shape)).astype(np.float32)
-        self.chunk = to_device_frames(chunk, self.device)
-        self.chunk_out = wp.empty_like(self.chunk)
-
-    def warp_step(self):
-        self.est.process(self.chunk, self.chunk_out)
-
-
 class LMSQuadsCase(LMSCase):
     """LMS with the previous CUDA kernel, 4 pixels of a row per thread with
     32-bit loads (update_lms_3x3_x4): the baseline of the "strips" kernel."""
@@ -329,7 +309,7 @@ class FitCase(Case):
         return phi, ev, np.abs(ev).max(axis=1), np.linalg.det(phi), q[:, 0, 1] / q[:, 1, 1]
 
 
-CASES = {c.name: c for c in (LMSCase, LMSFramesCase, LMSQuadsCase, LMSOnePixelCase, RLSCase, RLSRowsCase, BlockStatsCase,
+CASES = {c.name: c for c in (LMSCase, LMSQuadsCase, LMSOnePixelCase, RLSCase, RLSRowsCase, BlockStatsCase,
                              BlockStatsPixelsCase, CorrelationCase, FitCase)}
 
 

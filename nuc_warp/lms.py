@@ -62,52 +62,9 @@ class LMSEstimator(Estimator):
 
     def graph_safe(self, num_frames):
         # an even number of ping-pong swaps leaves the state where it started
-        if self.observers or self.sample_every:
-            return False
-        swaps = len(frame_groups(num_frames)) if self.kernel == "frames" else num_frames
-        return swaps % 2 == 0
-
-    def process(self, frames, corrected=None):
-        if self.kernel != "frames":
-            return super().process(frames, corrected)
-        # temporal blocking: up to MAX_FRAMES frames per launch
-        self._check_frames(frames)
-        corrected = wp.empty_like(frames) if corrected is None else corrected
-        total = frames.shape[0] // self.num_pixels
-        if self.sample_every:  # groups end where the samples are taken
-            groups, t = [], 0
-            while t < total:
-                to_sample = self.sample_every - (self.frames_seen + t) % self.sample_every
-                groups.append(min(lms_kernels.MAX_FRAMES, total - t, to_sample))
-                t += groups[-1]
-        else:
-            groups = frame_groups(total)
-        t = 0
-        for f in groups:
-            self._launch_frames(frames, t * self.num_pixels, f, corrected)
-            t += f
-            self.frames_seen += f
-            if self.sample_every and self.frames_seen % self.sample_every == 0:
-                self._notify()
-        return corrected
-
-    def _launch_frames(self, frames, frame_offset, num_frames, corrected):
-        tile_h, tile_w = lms_kernels.FRAMES_TILE
-        tiles = self.batch * (-(-self.height // tile_h)) * (-(-self.width // tile_w))
-        threads = lms_kernels.FRAMES_THREADS if self.device.is_cuda else 1
-        kernel = lms_kernels.FRAMES_KERNELS[(self.neighbourhood == "cross", self.adaptive)]
-        wp.launch(kernel, tiles * threads,
-                  inputs=[frames, frame_offset, num_frames, self.gain, self.offset, self.height, self.width,
-                          self.step_size],
-                  outputs=[self._gain_next, self._offset_next, corrected], device=self.device,
-                  block_dim=lms_kernels.FRAMES_THREADS if self.device.is_cuda else 256)
-        self.gain, self._gain_next = self._gain_next, self.gain
-        self.offset, self._offset_next = self._offset_next, self.offset
+        return not self.observers and not self.sample_every and num_frames % 2 == 0
 
     def step(self, frames, frame_offset, corrected):
-        if self.kernel == "frames":
-            self._launch_frames(frames, frame_offset, 1, corrected)
-            return
         cross = int(self.neighbourhood == "cross")
         state = [self.gain, self.offset]
         outputs = [self._gain_next, self._offset_next, corrected]
@@ -139,19 +96,7 @@ class LMSEstimator(Estimator):
         self.offset, self._offset_next = self._offset_next, self.offset
 
 
-KERNELS = ("image", "frames", "strips", "3x3_x4", "3x3", "pixels")
-
-
-def frame_groups(num_frames: int) -> list:
-    """Frames per launch of the temporally blocked kernel for a chunk: at
-    most MAX_FRAMES each, as even as possible, and an even number of launches
-    when num_frames >= 2 (ping-pong buffers end where they started, so a chunk
-    can be replayed from a CUDA graph)."""
-    groups = -(-num_frames // lms_kernels.MAX_FRAMES)
-    if groups % 2 and num_frames >= 2:
-        groups += 1
-    base, extra = divmod(num_frames, groups) if groups else (0, 0)
-    return [base + (g < extra) for g in range(groups)]
+KERNELS = ("image", "strips", "3x3_x4", "3x3", "pixels")
 
 
 def default_kernel(device, window: int, width: int) -> str:

@@ -6,7 +6,7 @@ import warp as wp
 
 from nuc_warp import LMSEstimator
 from nuc_warp.estimator import collect_history, strips_fit, to_device_frames
-from nuc_warp.lms import default_kernel, frame_groups
+from nuc_warp.lms import default_kernel
 from nuc_warp.metrics import mean_psnr, roughness_numpy
 from nuc_warp.reference import lms_step, lms_step_fast
 from nuc_warp.simulate import simulate_sequence
@@ -33,7 +33,7 @@ def assert_rel(actual, expected, rtol=RTOL):
 
 WINDOWS = [(3, "box", False), (3, "cross", False), (3, "box", True), (3, "cross", True), (5, "box", False),
            (5, "cross", True)]
-KERNELS = ["image", "frames", "strips", "3x3_x4", "3x3", "pixels"]  # all but "pixels" serve 3x3 windows only
+KERNELS = ["image", "strips", "3x3_x4", "3x3", "pixels"]  # all but "pixels" serve 3x3 windows only
 CASES = [(k, *win) for k in KERNELS for win in WINDOWS if k == "pixels" or win[0] == 3]
 
 
@@ -74,41 +74,6 @@ def test_strips_kernel_at_any_strip_height(device, rng, shape, rows_per_thread, 
     est = LMSEstimator(b, h, w, device, step=0.2, neighbourhood=neighbourhood, adaptive=adaptive)
     est.kernel, est.rows_per_thread = "strips", rows_per_thread
     check_against_reference(est, frames, 3, neighbourhood, adaptive)
-
-
-@pytest.mark.parametrize("neighbourhood,adaptive", [("box", False), ("cross", True), ("box", True)])
-def test_temporally_blocked_kernel_across_tiles(device, rng, neighbourhood, adaptive):
-    """Several 32 x 56 tiles (halos between them and partial tiles at the
-    edges), 11 frames in launches of 3, 3, 3, 2 frames, then single steps."""
-    frames = rng.uniform(0.1, 0.9, (13, 2, 61, 120)).astype(np.float32)
-    est = LMSEstimator(2, 61, 120, device, step=0.2, neighbourhood=neighbourhood, adaptive=adaptive)
-    est.kernel = "frames"
-    assert frame_groups(11) == [3, 3, 3, 2]
-    dev_frames = to_device_frames(frames, device)
-    n_pix = 2 * 61 * 120
-    corrected = wp.empty_like(dev_frames)
-    est.process(dev_frames[: 11 * n_pix], corrected[: 11 * n_pix])
-    for t in (11, 12):
-        est.step(dev_frames, t * n_pix, corrected)
-    g_ref, o_ref, x_ref = run_reference(frames, 0.2, 1, neighbourhood == "cross", adaptive)
-    assert_rel(corrected.numpy().reshape(frames.shape), x_ref)
-    assert_rel(est.gain.numpy().reshape(2, 61, 120), g_ref)
-    assert_rel(est.offset.numpy().reshape(2, 61, 120), o_ref)
-
-
-def test_temporally_blocked_kernel_samples_on_time(device, rng):
-    frames = rng.uniform(0.1, 0.9, (10, 1, 12, 16)).astype(np.float32)
-    histories = []
-    for kernel in ("frames", "pixels"):
-        est = LMSEstimator(1, 12, 16, device, step=0.2, sample_every=3)
-        est.kernel = kernel
-        history = collect_history(est)
-        est.process(to_device_frames(frames, device))
-        histories.append(history)
-    assert len(histories[0]) == len(histories[1]) == 3
-    for (a0, b0), (a1, b1) in zip(*histories):
-        assert_rel(a0, a1)
-        assert_rel(b0, b1)
 
 
 def test_default_kernels():
