@@ -15,12 +15,16 @@ mean is taken over the window pixels inside the image. With the adaptive step
 ``eta = step / (1 + var)``, ``var`` is the variance of the raw frame over the
 window plus the centre.
 
-Three kernels compute the same step (tests hold each to NumPy):
+Several kernels compute the same step (tests hold each to NumPy):
 
 * ``update_lms_pixels``: one thread per pixel, any radius.
+* ``STRIPS_KERNELS[(cross, adaptive)]`` (``update_lms_3x3_strips_*``): the
+  CUDA path for 3x3 windows when W % 4 == 0: a strip of 4 columns x
+  ``rows_per_thread`` rows per thread, 16-byte loads and stores, the window
+  sliding down the rows in registers; one kernel per window kind.
 * ``update_lms_3x3``: one thread per pixel, radius 1 unrolled, coalesced flat
-  indexing; ``update_lms_3x3_x4`` the same for 4 pixels of a row per thread:
-  the CUDA paths (``LMSEstimator.pixels_per_thread`` 1 or 4).
+  indexing; ``update_lms_3x3_x4`` the same for 4 pixels of a row per thread
+  (the CUDA path when W % 4 != 0).
 * ``update_lms_image``: one thread per image running vectorisable C++ row
   loops (a ``wp.func_native`` snippet), radius 1, for Warp's CPU backend,
   which runs a launch as one serial loop. Column sums of 3 rows are formed
@@ -517,46 +521,57 @@ LMS_STRIPS_CPP = r"""
 """
 
 
-@wp.func_native(LMS_STRIPS_CPP)
-def lms_strips_cpp(
-    frames: wp.array(dtype=wp.float32),
-    frame_offset: int,
-    gain_in: wp.array(dtype=wp.float32),
-    offset_in: wp.array(dtype=wp.float32),
-    height: int,
-    width: int,
-    cross: int,
-    step: float,
-    adaptive: int,
-    rows_per_thread: int,
-    thread: int,
-    gain_out: wp.array(dtype=wp.float32),
-    offset_out: wp.array(dtype=wp.float32),
-    corrected: wp.array(dtype=wp.float32),
-): ...
+def _strips_kernel(cross: bool, adaptive: bool):
+    """``update_lms_3x3_strips`` for one window kind, compiled with ``cross``
+    and ``adaptive`` as constants (the raw values of the window rows, kept for
+    the adaptive step only, then take no registers)."""
+    tag = ("cross" if cross else "box") + ("_adaptive" if adaptive else "")
+    snippet = (f"    constexpr bool cross = {str(cross).lower()}, adaptive = {str(adaptive).lower()};\n"
+               + LMS_STRIPS_CPP)
+
+    def native(
+        frames: wp.array(dtype=wp.float32),
+        frame_offset: int,
+        gain_in: wp.array(dtype=wp.float32),
+        offset_in: wp.array(dtype=wp.float32),
+        height: int,
+        width: int,
+        step: float,
+        rows_per_thread: int,
+        thread: int,
+        gain_out: wp.array(dtype=wp.float32),
+        offset_out: wp.array(dtype=wp.float32),
+        corrected: wp.array(dtype=wp.float32),
+    ): ...
+
+    native.__name__ = native.__qualname__ = f"lms_strips_{tag}_cpp"
+    native = wp.func_native(snippet)(native)
+
+    def update_lms_3x3_strips(
+        frames: wp.array(dtype=wp.float32),
+        frame_offset: int,
+        gain_in: wp.array(dtype=wp.float32),
+        offset_in: wp.array(dtype=wp.float32),
+        height: int,
+        width: int,
+        step: float,
+        rows_per_thread: int,
+        gain_out: wp.array(dtype=wp.float32),
+        offset_out: wp.array(dtype=wp.float32),
+        corrected: wp.array(dtype=wp.float32),
+    ):
+        """The step of ``update_lms_3x3`` for a strip of 4 columns x
+        ``rows_per_thread`` rows per thread; launch over
+        B * ceil(H / rows_per_thread) * W/4. Needs W % 4 == 0, every array
+        16-byte aligned and ``frame_offset`` % 4 == 0
+        (nuc_warp.estimator.strips_fit); other arguments as in
+        ``update_lms_pixels``."""
+        native(frames, frame_offset, gain_in, offset_in, height, width, step, rows_per_thread, wp.tid(), gain_out,
+               offset_out, corrected)
+
+    return wp.kernel(update_lms_3x3_strips, name=f"update_lms_3x3_strips_{tag}")
 
 
-@wp.kernel
-def update_lms_3x3_strips(
-    frames: wp.array(dtype=wp.float32),
-    frame_offset: int,
-    gain_in: wp.array(dtype=wp.float32),
-    offset_in: wp.array(dtype=wp.float32),
-    height: int,
-    width: int,
-    cross: int,
-    step: float,
-    adaptive: int,
-    rows_per_thread: int,
-    gain_out: wp.array(dtype=wp.float32),
-    offset_out: wp.array(dtype=wp.float32),
-    corrected: wp.array(dtype=wp.float32),
-):
-    """The step of ``update_lms_3x3`` for a strip of 4 columns x
-    ``rows_per_thread`` rows per thread; launch over
-    B * ceil(H / rows_per_thread) * W/4. Needs W % 4 == 0, every array
-    16-byte aligned and ``frame_offset`` % 4 == 0 (nuc_warp.estimator.strips_fit);
-    other
-    arguments as in ``update_lms_pixels``."""
-    lms_strips_cpp(frames, frame_offset, gain_in, offset_in, height, width, cross, step, adaptive, rows_per_thread,
-                   wp.tid(), gain_out, offset_out, corrected)
+# (cross, adaptive) -> the strips kernel for that window
+STRIPS_KERNELS = {(cross, adaptive): _strips_kernel(cross, adaptive) for cross in (False, True)
+                  for adaptive in (False, True)}

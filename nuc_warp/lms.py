@@ -79,8 +79,10 @@ class LMSEstimator(Estimator):
                       device=self.device)
         elif kernel == "strips":
             k = self.rows_per_thread
-            wp.launch(lms_kernels.update_lms_3x3_strips, self.batch * (-(-self.height // k)) * (self.width // 4),
-                      inputs=[frames, frame_offset, *state, *common, k], outputs=outputs, device=self.device)
+            wp.launch(lms_kernels.STRIPS_KERNELS[(bool(cross), self.adaptive)],
+                      self.batch * (-(-self.height // k)) * (self.width // 4),
+                      inputs=[frames, frame_offset, *state, self.height, self.width, self.step_size, k],
+                      outputs=outputs, device=self.device)
         elif kernel == "3x3_x4":
             wp.launch(lms_kernels.update_lms_3x3_x4, self.batch * self.height * ((self.width + 3) // 4),
                       inputs=[frames, frame_offset, *state, *common], outputs=outputs, device=self.device)
