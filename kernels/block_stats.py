@@ -15,6 +15,8 @@ catastrophically and plain Welford on y loses ~1e-6 of the mean.
 
 import warp as wp
 
+from .strips import VECTOR_CPP
+
 wp.set_module_options({"enable_backward": False})
 
 
@@ -216,9 +218,7 @@ def accumulate_moments_image(
 # (Warp's vector types are 4-byte aligned, so its own loads are 32-bit; see
 # kernels/lms.py). Same arithmetic as ``accumulate_moments``; plain C++, so
 # the same code runs (and is tested) on the CPU backend.
-ACCUMULATE_X4_CPP = r"""
-    struct alignas(16) F4 { float v[4]; };
-    auto ld = [](const float* p) { return *reinterpret_cast<const F4*>(p); };
+ACCUMULATE_X4_CPP = VECTOR_CPP + r"""
     const long p = 4 * (long)thread, n_pix = gain.shape[0];
     if (count == 1.0f) *reinterpret_cast<F4*>(shift.data + p) = ld(frames.data + frame_offset + p);
     const F4 s = ld(shift.data + p), g = ld(gain.data + p), o = ld(offset.data + p);

@@ -33,6 +33,8 @@ Several kernels compute the same step (tests hold each to NumPy):
 
 import warp as wp
 
+from .strips import STRIP_LAYOUT_CPP
+
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 
 
@@ -424,17 +426,7 @@ def update_lms_image(
 # of y, g, o is loaded once per thread, the left and right neighbour columns
 # as scalars (L1 hits: the neighbouring threads load those lines). Plain C++,
 # so the same code runs (and is tested) on the CPU backend.
-LMS_STRIPS_CPP = r"""
-    struct alignas(16) F4 { float v[4]; };
-    const int W = width, H = height, K = rows_per_thread;
-    const int quads = W >> 2;
-    const int strips = (H + K - 1) / K;
-    const int c = (int)(thread % quads);
-    const long rest = thread / quads;
-    const int i0 = (int)(rest % strips) * K;
-    const int i1 = i0 + K < H ? i0 + K : H;
-    const long img = (rest / strips) * (long)H * W;
-    const int j0 = 4 * c;
+LMS_STRIPS_CPP = STRIP_LAYOUT_CPP + r"""
     const float wl = c > 0 ? 1.0f : 0.0f, wr = c < quads - 1 ? 1.0f : 0.0f;
     const int jl = c > 0 ? j0 - 1 : j0, jr = c < quads - 1 ? j0 + 4 : j0 + 3;
     const float* __restrict Y = frames.data + frame_offset + img;
@@ -449,9 +441,9 @@ LMS_STRIPS_CPP = r"""
             return 0.0f;
         }
         const long r = (long)i * W;
-        y4 = *reinterpret_cast<const F4*>(Y + r + j0);
-        g4 = *reinterpret_cast<const F4*>(G + r + j0);
-        o4 = *reinterpret_cast<const F4*>(O + r + j0);
+        y4 = ld(Y + r + j0);
+        g4 = ld(G + r + j0);
+        o4 = ld(O + r + j0);
 #pragma unroll
         for (int k = 0; k < 4; ++k) { y[k + 1] = y4.v[k]; x[k + 1] = g4.v[k] * y4.v[k] + o4.v[k]; }
         const float yl = Y[r + jl], yr = Y[r + jr];

@@ -14,6 +14,7 @@ P is symmetric; it is stored as 3 floats per pixel (p11, p12, p22).
 import warp as wp
 
 from .filters import filter_along, filter_corrected_along_row
+from .strips import STRIP_LAYOUT_CPP
 
 wp.set_module_options({"enable_backward": False})
 
@@ -262,17 +263,8 @@ def update_rls_image(
 # slot 8; slot s holds row i + r - 8 + s. Radius r <= 4 (window <= 9). The
 # gain and offset are ping-ponged (neighbours read the state before the
 # step); P is updated in place. Plain C++: the same code runs on the CPU.
-RLS_STRIPS_CPP = RLS_PIXEL_CPP + r"""
-    struct alignas(16) F4 { float v[4]; };
-    const int W = width, H = height, K = rows_per_thread, R = radius;
-    const int quads = W >> 2;
-    const int strips = (H + K - 1) / K;
-    const int c = (int)(thread % quads);
-    const long rest = thread / quads;
-    const int i0 = (int)(rest % strips) * K;
-    const int i1 = i0 + K < H ? i0 + K : H;
-    const long img = (rest / strips) * (long)H * W;
-    const int j0 = 4 * c;
+RLS_STRIPS_CPP = RLS_PIXEL_CPP + STRIP_LAYOUT_CPP + r"""
+    const int R = radius;
     const bool has_left = c > 0, has_right = c < quads - 1;
     const float* __restrict Y = frames.data + frame_offset + img;
     const float* __restrict G = gain_in.data + img;
@@ -299,7 +291,6 @@ RLS_STRIPS_CPP = RLS_PIXEL_CPP + r"""
         }
         inv_hnorm[k] = 1.0f / s;
     }
-    auto ld = [](const float* p) { return *reinterpret_cast<const F4*>(p); };
     float ring[9][4], valid[9];
 #pragma unroll
     for (int s = 0; s < 9; ++s) {
