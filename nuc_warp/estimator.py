@@ -138,7 +138,7 @@ def strips_fit(width: int, *arrays) -> bool:
 def strip_rows(num_pixels: int) -> int:
     """Rows per thread of the "strips" kernels for B*H*W pixels: longer strips
     move less halo, shorter ones give more threads. Measured on an H100
-    (bench/results/h100_rows_*): with up to 2^16 4-pixel quads 1 row is best,
+    (bench/results/h100_rows_sweep.txt): with up to 2^16 4-pixel quads 1 row is best,
     up to 2^20 quads 2 rows, above that 4 rows."""
     quads = num_pixels // 4
     return 1 if quads <= 1 << 16 else (2 if quads < 1 << 20 else 4)

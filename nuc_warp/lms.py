@@ -27,6 +27,9 @@ class LMSEstimator(Estimator):
 
     Attributes:
         gain, offset: g, o after the last step, wp.array float32 (B*H*W,).
+        kernel: the kernel variant (``KERNELS``, default ``default_kernel``);
+            tests and bench/ set it to compare variants.
+        rows_per_thread: strip height of the "strips" kernel (estimator.strip_rows).
     """
 
     method = "lms"

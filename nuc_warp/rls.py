@@ -44,6 +44,9 @@ class RLSEstimator(Estimator):
     Attributes:
         gain, offset: g, o, wp.array float32 (B*H*W,).
         p11, p12, p22: P per pixel, wp.array float32 (B*H*W,).
+        kernel: the kernel variant (``KERNELS``, default ``default_kernel``);
+            tests and bench/ set it to compare variants.
+        rows_per_thread: strip height of the "strips" kernel (estimator.strip_rows).
     """
 
     method = "rls"
