@@ -1,16 +1,23 @@
 """The streaming pipeline behind ``nuc-warp correct``.
 
-    reader thread -> staging ring (pinned on CUDA) -> host-to-device copy
-    -> estimator (one CUDA graph replay per chunk where the estimator allows)
-    -> device-to-host copy into an output ring -> writer thread pool
+    reader thread -> staging ring (pinned on CUDA)
+    -> host-to-device copy (copy stream)
+    -> estimator, one CUDA graph replay per chunk where the estimator allows
+       (compute stream)
+    -> device-to-host copy into a pinned output ring (second copy stream)
+    -> writer thread pool
 
-Queues and rings are bounded, so memory is O(depth * chunk) whatever the
-sequence length and a slow stage holds the others back. The writer pool
-encodes EXR frames in parallel (OpenImageIO releases the GIL). An error in any
-stage stops the run: the reader stops, queued writes are cancelled, the error
-is raised; every file already written is complete (each is renamed into place).
-On the CPU the same code runs with the staging and output rings as the
-estimator's own buffers (no copies, no graphs).
+On CUDA the three streams are ordered by events and two chunks are in flight
+on the device, each with its own buffers and graph: while chunk k is
+computed, chunk k+1 can be uploaded and chunk k-1 downloaded, and the main
+thread hands chunk k-1 to the writers. Queues and rings are bounded, so memory
+is O(depth * chunk) whatever the sequence length and a slow stage holds the
+others back. The writer pool encodes EXR frames in parallel (OpenImageIO
+releases the GIL). An error in any stage stops the run: the reader stops,
+queued writes are cancelled, the error is raised; every file already written
+is complete (each is renamed into place). On the CPU the same code runs as a
+simple loop with the staging and output rings as the estimator's own buffers
+(no copies, streams or graphs).
 """
 
 from __future__ import annotations
