@@ -128,11 +128,11 @@ class Estimator:
         self.samples += 1
 
 
-def strips_fit(width: int, *arrays) -> bool:
-    """Whether the vector-load "strips" kernels (kernels/lms.py, rls.py) may
-    run: W % 4 == 0 and every array's data 16-byte aligned (frame offsets into
-    them are then multiples of 4 as well)."""
-    return width % 4 == 0 and all(a.ptr % 16 == 0 for a in arrays)
+def strips_fit(width: int, frame_offset: int, *arrays) -> bool:
+    """Whether the 16-byte vector-load kernels (kernels/strips.py) may run:
+    rows of ``width`` values (W, or B*H*W for per-pixel kernels) a multiple of
+    4, ``frame_offset`` a multiple of 4 and every array's data 16-byte aligned."""
+    return width % 4 == 0 and frame_offset % 4 == 0 and all(a.ptr % 16 == 0 for a in arrays)
 
 
 def strip_rows(num_pixels: int) -> int:

@@ -73,8 +73,7 @@ class LMSEstimator(Estimator):
         outputs = [self._gain_next, self._offset_next, corrected]
         common = [self.height, self.width, cross, self.step_size, int(self.adaptive)]
         kernel = self.kernel
-        if kernel == "strips" and not (frame_offset % 4 == 0 and strips_fit(self.width, frames, corrected,
-                                                                                         *state, *outputs[:2])):
+        if kernel == "strips" and not strips_fit(self.width, frame_offset, frames, corrected, *state, *outputs[:2]):
             kernel = "3x3_x4"  # e.g. frames in a buffer that is not 16-byte aligned
         if kernel == "image":
             wp.launch(lms_kernels.update_lms_image, self.batch,

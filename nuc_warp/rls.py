@@ -94,8 +94,8 @@ class RLSEstimator(Estimator):
         dev, r = self.device, self.window // 2
         state = [self.gain, self.offset, self.p11, self.p12, self.p22]
         kernel = self.kernel
-        if kernel == "strips" and not (frame_offset % 4 == 0 and strips_fit(
-                self.width, frames, corrected, *state, self._gain_next, self._offset_next)):
+        if kernel == "strips" and not strips_fit(self.width, frame_offset, frames, corrected, *state,
+                                                 self._gain_next, self._offset_next):
             kernel = "rows"  # e.g. frames in a buffer that is not 16-byte aligned
         if kernel == "image":
             wp.launch(rls_kernels.update_rls_image, self.batch,

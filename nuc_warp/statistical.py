@@ -142,8 +142,8 @@ class StatisticalEstimator(Estimator):
         self.in_block += num_frames
         outputs = [self.shift, self.mean, self.m2, corrected]
         kernel = self.kernel
-        if kernel == "x4" and not (frame_offset % 4 == 0 and strips_fit(self.num_pixels, frames, corrected, self.gain,
-                                                                         self.offset, *outputs[:3])):
+        if kernel == "x4" and not strips_fit(self.num_pixels, frame_offset, frames, corrected, self.gain,
+                                             self.offset, *outputs[:3]):
             kernel = "pixels"  # e.g. frames in a buffer that is not 16-byte aligned
         if kernel == "image":
             wp.launch(block_kernels.accumulate_moments_image, self.batch,

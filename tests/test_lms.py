@@ -55,7 +55,7 @@ def check_against_reference(est, frames, window, neighbourhood, adaptive):
     n, b, h, w = frames.shape
     device_frames = to_device_frames(frames, est.device)
     if est.kernel == "strips":  # the kernel must not fall back to 3x3_x4
-        assert strips_fit(w, device_frames, est.gain, est.offset, est._gain_next, est._offset_next)
+        assert strips_fit(w, 0, device_frames, est.gain, est.offset, est._gain_next, est._offset_next)
     corrected = est.process(device_frames).numpy().reshape(n, b, h, w)
     g_ref, o_ref, x_ref = run_reference(frames, 0.2, window // 2, neighbourhood == "cross", adaptive)
     assert_rel(corrected, x_ref)

@@ -42,7 +42,7 @@ def check_against_reference(device, rng, kernel, window, kind, shape, rows_per_t
     est.kernel, est.rows_per_thread = kernel, rows_per_thread
     device_frames = to_device_frames(frames, device)
     if kernel == "strips":  # the kernel must not fall back to "rows"
-        assert strips_fit(w, device_frames, est.gain, est.offset, est._gain_next, est._offset_next, est.p11)
+        assert strips_fit(w, 0, device_frames, est.gain, est.offset, est._gain_next, est._offset_next, est.p11)
     corrected = est.process(device_frames).numpy().reshape(n, b, h, w)
     taps = filter_taps(est.window, kind)
     ones, zeros = np.ones((b, h, w), np.float32), np.zeros((b, h, w), np.float32)
