@@ -239,17 +239,18 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
             _wait(hs.pending)  # the host slot's frames have been written
             frames, corrected = upload(ds, buf, count)
             if not cuda:  # the estimator works in the host slot's buffers
-                corrected, ds = hs.out[:count], hs
+                corrected = hs.out[:count]
+            sums = ds if cuda else hs
             if cuda and use_graphs and n == chunk_frames and estimator.graph_safe(n):
                 if ds.graph is None:
                     with wp.ScopedCapture(device=dev, stream=compute) as capture:
-                        step(frames, corrected, ds)
+                        step(frames, corrected, sums)
                     ds.graph = capture.graph
                 else:
                     estimator.frames_seen += n  # the replay does what the capture recorded
                 wp.capture_launch(ds.graph, stream=compute)
             else:
-                step(frames, corrected, ds)
+                step(frames, corrected, sums)
             if cuda:
                 if rescale:
                     wp.launch(parameter_kernels.scale_images, count,
@@ -285,7 +286,8 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
 
 class _HostSlot:
     """Host side of one chunk on its way to the writers: the corrected frames
-    (pinned on CUDA), the roughness sums, and the pending writes."""
+    (pinned on CUDA), the roughness sums (on the CPU the kernels write them
+    here directly), and the pending writes."""
 
     def __init__(self, size, rows, dev):
         cuda = dev.is_cuda
@@ -293,7 +295,6 @@ class _HostSlot:
         self.sums_raw = wp.empty(3 * rows, dtype=wp.float64, device="cpu", pinned=cuda)
         self.sums_corr = wp.empty_like(self.sums_raw)
         self.pending = []
-        self.graph = None  # (CPU: the slot doubles as the device slot)
         self.ready = wp.Event(dev) if cuda else None  # its results have reached the host
 
 
