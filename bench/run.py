@@ -67,6 +67,15 @@ class Case:
         self.device = wp.get_device(device)
         self.shape = (batch, height, width)
 
+    def torch_arrays(self, *arrays):
+        """``arrays`` as torch tensors on the case's device, copied on the first
+        call only (torch_step's state then lives in them)."""
+        if not hasattr(self, "_torch"):
+            import torch
+
+            self._torch = [torch.from_numpy(a).to(str(self.device)) for a in arrays]
+        return self._torch
+
 
 class LMSCase(Case):
     """LMS step, 3x3 box: reads y, g, o; writes g, o, x (24 bytes/pixel)."""
@@ -93,10 +102,7 @@ class LMSCase(Case):
         import torch
         import torch.nn.functional as F
 
-        if not hasattr(self, "_torch"):
-            dev = torch.device(str(self.device))
-            self._torch = [torch.from_numpy(a).to(dev) for a in (self.y, self.g, self.o)]
-        y, g, o = self._torch
+        y, g, o = self.torch_arrays(self.y, self.g, self.o)
         x = g * y + o
         total = F.avg_pool2d(F.pad(x[:, None], (1, 1, 1, 1)), 3, 1, divisor_override=1)[:, 0]
         count = F.avg_pool2d(F.pad(torch.ones_like(x[:1, None]), (1, 1, 1, 1)), 3, 1, divisor_override=1)[:, 0]
@@ -149,14 +155,11 @@ class RLSCase(Case):
         import torch
         import torch.nn.functional as F
 
-        if not hasattr(self, "_torch"):
-            dev = torch.device(str(self.device))
-            self._torch = [torch.from_numpy(a).to(dev) for a in (self.y, *self.state)]
-            taps = torch.from_numpy(self.taps).to(dev)
+        y, g, o, p11, p12, p22 = self.torch_arrays(self.y, *self.state)
+        if not hasattr(self, "_kernel"):
+            taps = torch.from_numpy(self.taps).to(y.device)
             self._kernel = (taps[:, None] * taps[None, :])[None, None]
-            ones = torch.ones_like(self._torch[0][:1, None])
-            self._norm = F.conv2d(ones, self._kernel, padding=len(self.taps) // 2)[:, 0]
-        y, g, o, p11, p12, p22 = self._torch
+            self._norm = F.conv2d(torch.ones_like(y[:1, None]), self._kernel, padding=len(self.taps) // 2)[:, 0]
         lam = 0.995
         x = g * y + o
         d = F.conv2d(x[:, None], self._kernel, padding=len(self.taps) // 2)[:, 0] / self._norm
@@ -217,13 +220,8 @@ class BlockStatsCase(Case):
         return g * self.y + o
 
     def torch_step(self):
-        import torch
-
-        if not hasattr(self, "_torch"):
-            dev = torch.device(str(self.device))
-            self._torch = [torch.from_numpy(a).to(dev) for a in (self.y, *self.np_state[:5])]
-            self._count = 1.0
-        y, shift, mean, m2, g, o = self._torch
+        y, shift, mean, m2, g, o = self.torch_arrays(self.y, *self.np_state[:5])
+        self._count = getattr(self, "_count", 1.0)
         d = y - shift
         delta = d - mean
         mean += delta / self._count

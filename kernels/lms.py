@@ -281,6 +281,19 @@ def update_lms_3x3_x4(
             corrected[f + p] = x
 
 
+# The step size in C++ (``adapted_step``), shared by the CPU and CUDA snippets:
+# eta, or eta / (1 + var) with var the variance from the window's sums of y
+# and y^2 over n pixels.
+LMS_STEP_CPP = r"""
+    auto lms_eta = [&](float sy, float syy, float n) {
+        if (!adaptive) return step;
+        const float mean = sy / n;
+        const float v = syy / n - mean * mean;
+        return step / (1.0f + (v > 0.0f ? v : 0.0f));
+    };
+"""
+
+
 # One image per call: the row loops below are plain C++ that clang
 # auto-vectorises. Warp 1.19 does not vectorise the loops of its own CPU code
 # ("loop not vectorized: cannot identify array bounds"), which leaves a Warp
@@ -288,7 +301,7 @@ def update_lms_3x3_x4(
 # the centre-row x and the 3-row column sums into scratch, pass 2 forms the
 # window mean from them and updates the state. Edge columns use the general
 # ``update`` lambda, interior columns a branch-free loop.
-LMS_IMAGE_CPP = r"""
+LMS_IMAGE_CPP = LMS_STEP_CPP + r"""
     const int W = width;
     for (int i = 0; i < height; ++i) {
         const long row = ((long)image * height + i) * W;
@@ -336,12 +349,7 @@ LMS_IMAGE_CPP = r"""
                 if (adaptive) { sy = wl * cy[jl] + cy[j] + wr * cy[jr];
                                 syy = wl * cyy[jl] + cyy[j] + wr * cyy[jr]; n = count; }
             }
-            float eta = step;
-            if (adaptive) {
-                const float mean = sy / n;
-                const float v = syy / n - mean * mean; const float var = v > 0.0f ? v : 0.0f;
-                eta = step / (1.0f + var);
-            }
+            const float eta = lms_eta(sy, syy, n);
             const float x = xs[j];
             const float err = x - total / count;
             go[j] = gc[j] - eta * err * yc[j];
@@ -426,7 +434,7 @@ def update_lms_image(
 # of y, g, o is loaded once per thread, the left and right neighbour columns
 # as scalars (L1 hits: the neighbouring threads load those lines). Plain C++,
 # so the same code runs (and is tested) on the CPU backend.
-LMS_STRIPS_CPP = STRIP_LAYOUT_CPP + r"""
+LMS_STRIPS_CPP = LMS_STEP_CPP + STRIP_LAYOUT_CPP + r"""
     const float wl = c > 0 ? 1.0f : 0.0f, wr = c < quads - 1 ? 1.0f : 0.0f;
     const int jl = c > 0 ? j0 - 1 : j0, jr = c < quads - 1 ? j0 + 4 : j0 + 3;
     const float* __restrict Y = frames.data + frame_offset + img;
@@ -488,12 +496,7 @@ LMS_STRIPS_CPP = STRIP_LAYOUT_CPP + r"""
                     n = count;
                 }
             }
-            float eta = step;
-            if (adaptive) {
-                const float mean = sy / n;
-                const float v = syy / n - mean * mean;
-                eta = step / (1.0f + (v > 0.0f ? v : 0.0f));
-            }
+            const float eta = lms_eta(sy, syy, n);
             const float x = xc[k + 1];
             const float err = x - total / count;
             go.v[k] = gc.v[k] - eta * err * y4c.v[k];
