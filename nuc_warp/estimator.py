@@ -37,6 +37,11 @@ class Estimator:
     """
 
     method = "base"
+    # Per-pixel state (names of wp.array attributes) and host scalars that
+    # ``state_dict``/``load_state_dict`` save and restore (checkpoints):
+    # subclasses extend both tuples with everything their step reads.
+    state_arrays: tuple = ("gain", "offset")
+    state_scalars: tuple = ("frames_seen", "samples")
 
     def __init__(self, batch: int, height: int, width: int, device=None, sample_every: int = 0):
         if batch < 1 or height < 1 or width < 1:
@@ -119,6 +124,33 @@ class Estimator:
         a, b = self.detector_parameters()
         shape = (self.batch, self.height, self.width)
         return a.numpy().reshape(shape), b.numpy().reshape(shape)
+
+    def state_dict(self) -> dict:
+        """The estimator's state as host copies: ``state_arrays`` as NumPy
+        arrays (their own dtype and flat shape), ``state_scalars`` as Python
+        values. ``load_state_dict`` of the result restores the estimator
+        exactly (same shape, method and parameters)."""
+        state = {name: getattr(self, name).numpy().copy() for name in self.state_arrays}
+        state.update({name: getattr(self, name) for name in self.state_scalars})
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a ``state_dict``; raises InputError on a missing entry or a
+        shape/dtype that does not match this estimator."""
+        for name in self.state_arrays:
+            if name not in state:
+                raise InputError(f"saved state has no '{name}'")
+            target = getattr(self, name)
+            values = np.asarray(state[name])
+            if values.shape != tuple(target.shape) or values.dtype != np.dtype(wp.dtype_to_numpy(target.dtype)):
+                raise InputError(f"saved state '{name}' is {values.dtype} {values.shape}, expected "
+                                 f"{np.dtype(wp.dtype_to_numpy(target.dtype))} {tuple(target.shape)}")
+            wp.copy(target, wp.array(np.ascontiguousarray(values), dtype=target.dtype, device=self.device))
+        for name in self.state_scalars:
+            if name not in state:
+                raise InputError(f"saved state has no '{name}'")
+            value = state[name]
+            setattr(self, name, value.item() if isinstance(value, np.ndarray) else value)
 
     def _notify(self) -> None:
         if self.observers:

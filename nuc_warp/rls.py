@@ -50,6 +50,7 @@ class RLSEstimator(Estimator):
     """
 
     method = "rls"
+    state_arrays = ("gain", "offset", "p11", "p12", "p22")
 
     def __init__(self, batch, height, width, device=None, *, forgetting: float = 0.995, delta: float = 1.0,
                  window: int = 5, filter: str = "box", sigma: float | None = None, p_bounds=None,

@@ -47,6 +47,9 @@ class StatisticalEstimator(Estimator):
     """
 
     method = "statistical"
+    state_arrays = ("gain", "offset", "detector_gain", "detector_offset", "shift", "mean", "m2", "estimated",
+                    "invalid")
+    state_scalars = ("frames_seen", "samples", "in_block", "t_min", "t_max")
 
     def __init__(self, batch, height, width, device=None, *, block: int = 64, t_min: float | None = None,
                  t_max: float | None = None, noise_var: float = 0.0, smoothing: float = 0.0, causal: bool = True,
