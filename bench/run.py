@@ -9,7 +9,10 @@ and the launches of one repetition back to back. Figures are reported as
 Mpixel*frames/s, effective bandwidth (the bytes the step must move, stated per
 case) and ratios to the NumPy implementation of the same update measured in
 the same run on the same machine (and to PyTorch eager on CUDA when torch is
-importable).
+importable). Every time is reported as min/median/max over the repetitions
+(the best alone hides the spread of a noisy machine), and every report names
+its provenance: the exact command, the host CPU model and core count, the GPU,
+the versions and the date.
 """
 
 from __future__ import annotations
@@ -41,19 +44,51 @@ DEFAULT_SIZES = [(1, 512, 640), (16, 512, 640)]
 QUICK_SIZES = [(1, 512, 640)]
 
 
-def best_time(fn, repeats: int, inner: int, sync=lambda: None) -> float:
-    """Best over ``repeats`` of the mean time of ``inner`` back-to-back calls, s."""
+def repeat_times(fn, repeats: int, inner: int, sync=lambda: None) -> np.ndarray:
+    """Per repetition, the mean time of ``inner`` back-to-back calls, s
+    (float64 (repeats,)); one untimed call first."""
     fn()
     sync()
-    best = float("inf")
+    times = []
     for _ in range(repeats):
         sync()
         t0 = time.perf_counter()
         for _ in range(inner):
             fn()
         sync()
-        best = min(best, (time.perf_counter() - t0) / inner)
-    return best
+        times.append((time.perf_counter() - t0) / inner)
+    return np.asarray(times)
+
+
+def best_time(fn, repeats: int, inner: int, sync=lambda: None) -> float:
+    """Best over ``repeats`` of the mean time of ``inner`` back-to-back calls, s."""
+    return float(repeat_times(fn, repeats, inner, sync).min())
+
+
+def spread(times: np.ndarray, scale: float = 1e3) -> dict:
+    """min/median/max of repetition times, in ms by default."""
+    return {"min": float(times.min()) * scale, "median": float(np.median(times)) * scale,
+            "max": float(times.max()) * scale, "repeats": int(times.size)}
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), else the platform's word for it."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def provenance(dev) -> dict:
+    """Where a result comes from: the exact command, host CPU, GPU, versions."""
+    return {"command": " ".join(["python", *sys.argv]), "cpu": cpu_model(), "cpu_count": os.cpu_count(),
+            "device": str(dev), "device_name": dev.name if dev.is_cuda else cpu_model(),
+            "warp": wp.__version__, "numpy": np.__version__, "python": platform.python_version(),
+            "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
 class Case:
@@ -408,8 +443,7 @@ def run(device: str, cases: list, sizes: list, quick: bool, rows_per_thread=None
     dev = wp.get_device(device)
     sync = lambda: wp.synchronize_device(dev)  # noqa: E731
     repeats, inner = (3, 5) if quick else (7, 20)
-    report = {"device": str(dev), "device_name": dev.name, "host": platform.processor() or platform.machine(),
-              "warp": wp.__version__, "numpy": np.__version__, "results": []}
+    report = {**provenance(dev), "results": []}
     torch = _torch_if_cuda(dev)
     if dev.is_cuda:
         report["copy_GBps"] = copy_bandwidth(dev)
@@ -420,15 +454,19 @@ def run(device: str, cases: list, sizes: list, quick: bool, rows_per_thread=None
             if rows_per_thread and hasattr(case, "est"):
                 case.est.rows_per_thread = rows_per_thread
             pixels = batch * height * width
-            t_warp = best_time(case.warp_step, repeats, inner, sync) / case.frames_per_call
+            warp_times = repeat_times(case.warp_step, repeats, inner, sync) / case.frames_per_call
+            t_warp = float(warp_times.min())
             t0 = time.perf_counter()
             case.numpy_step()
             slow = time.perf_counter() - t0 > 0.2  # e.g. linalg over millions of matrices
-            t_numpy = best_time(case.numpy_step, 2 if slow else repeats, 1 if slow else max(1, inner // 4))
+            numpy_times = repeat_times(case.numpy_step, 3 if slow else repeats, 1 if slow else max(1, inner // 4))
+            t_numpy = float(numpy_times.min())
             est = getattr(case, "est", None)
             row = {"case": name, "shape": [batch, height, width], "kernel": getattr(est, "kernel", None),
                    "rows_per_thread": getattr(est, "rows_per_thread", None), "warp_ms": t_warp * 1e3,
-                   "numpy_ms": t_numpy * 1e3, "speedup_vs_numpy": t_numpy / t_warp,
+                   "numpy_ms": t_numpy * 1e3, "warp_ms_spread": spread(warp_times),
+                   "numpy_ms_spread": spread(numpy_times), "speedup_vs_numpy": t_numpy / t_warp,
+                   "speedup_vs_numpy_median": float(np.median(numpy_times) / np.median(warp_times)),
                    "mpix_frames_per_s": pixels / t_warp / 1e6, "bytes_per_pixel": case.bytes_per_pixel,
                    "effective_GBps": pixels * case.bytes_per_pixel / t_warp / 1e9}
             if dev.is_cuda:
@@ -436,8 +474,10 @@ def run(device: str, cases: list, sizes: list, quick: bool, rows_per_thread=None
                 row.update(graph_ms=t_graph * 1e3, graph_GBps=pixels * case.bytes_per_pixel / t_graph / 1e9,
                            graph_fraction_of_copy=pixels * case.bytes_per_pixel / t_graph / 1e9 / report["copy_GBps"])
             if torch is not None and hasattr(case, "torch_step"):
-                t_torch = best_time(case.torch_step, repeats, inner, torch.cuda.synchronize)
-                row.update(torch_ms=t_torch * 1e3, speedup_vs_torch=t_torch / t_warp)
+                torch_times = repeat_times(case.torch_step, repeats, inner, torch.cuda.synchronize)
+                t_torch = float(torch_times.min())
+                row.update(torch_ms=t_torch * 1e3, torch_ms_spread=spread(torch_times),
+                           speedup_vs_torch=t_torch / t_warp)
             report["results"].append(row)
             print(_format(row), flush=True)
     return report
@@ -456,8 +496,12 @@ def _torch_if_cuda(dev):
 def _format(row) -> str:
     b, h, w = row["shape"]
     kernel = f"[{row['kernel']}{'/' + str(row['rows_per_thread']) if row['kernel'] == 'strips' else ''}]"
-    text = (f"{row['case']:<6} {kernel if row['kernel'] else '':<11} ({b:>2}, {h}, {w})  warp {row['warp_ms']:8.3f} ms  numpy {row['numpy_ms']:8.3f} ms  "
-            f"x{row['speedup_vs_numpy']:5.2f} vs numpy  {row['mpix_frames_per_s']:8.1f} Mpix*frames/s  "
+    ws, ns = row["warp_ms_spread"], row["numpy_ms_spread"]
+    text = (f"{row['case']:<6} {kernel if row['kernel'] else '':<11} ({b:>2}, {h}, {w})  "
+            f"warp {ws['min']:8.3f}/{ws['median']:.3f}/{ws['max']:.3f} ms  "
+            f"numpy {ns['min']:8.3f}/{ns['median']:.3f}/{ns['max']:.3f} ms (min/median/max)  "
+            f"x{row['speedup_vs_numpy']:5.2f} vs numpy (median x{row['speedup_vs_numpy_median']:.2f})  "
+            f"{row['mpix_frames_per_s']:8.1f} Mpix*frames/s  "
             f"{row['effective_GBps']:7.1f} GB/s")
     if "graph_ms" in row:
         text += f"  graph {row['graph_ms']:.4f} ms ({row['graph_GBps']:.0f} GB/s, {row['graph_fraction_of_copy']:.0%} of copy)"
@@ -482,7 +526,9 @@ def main(argv=None):
     wp.init()
     device = args.device or ("cuda:0" if wp.get_cuda_device_count() else "cpu")
     sizes = [tuple(s) for s in args.size] if args.size else (QUICK_SIZES if args.quick else DEFAULT_SIZES)
-    print(f"nuc-warp bench on {device} ({wp.get_device(device).name}), warp {wp.__version__}")
+    prov = provenance(wp.get_device(device))
+    print(f"nuc-warp bench on {device} ({prov['device_name']}; host CPU {prov['cpu']}, {prov['cpu_count']} cores), "
+          f"warp {wp.__version__}; command: {prov['command']}")
     report = run(device, args.case, sizes, args.quick, args.rows_per_thread)
     e2e = args.e2e or ((2, 32, 512, 640) if args.quick else None)
     if e2e:
