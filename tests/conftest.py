@@ -10,7 +10,6 @@ wp.config.quiet = True
 wp.config.log_level = wp.LOG_WARNING
 wp.init()
 
-import nuc_warp  # noqa: E402  (mounts nuc_warp.kernels when run from a checkout)
 from nuc_warp.kernels import block_stats, correlation, filters, lms, mat22, parameters, prediction, rls, roughness  # noqa: E402,E501
 
 DEVICES = ["cpu"] + [f"cuda:{i}" for i in range(wp.get_cuda_device_count())]

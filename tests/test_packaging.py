@@ -28,3 +28,14 @@ def test_installed_package_imports_the_kernels():
     import nuc_warp.kernels.lms as lms
 
     assert hasattr(lms, "update_lms_pixels") and lms.__name__ == "nuc_warp.kernels.lms"
+
+
+def test_a_subprocess_runs_this_checkout(tmp_path):
+    """The CLI tests run `python -m nuc_warp` in a subprocess: it must import
+    the code beside these tests (an editable install), not another copy."""
+    code = "import nuc_warp, nuc_warp.kernels.lms as k; print(nuc_warp.__file__); print(k.__file__)"
+    result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    package, kernel = (os.path.realpath(p) for p in result.stdout.split())
+    assert package == os.path.realpath(os.path.join(ROOT, "nuc_warp", "__init__.py"))
+    assert kernel == os.path.realpath(os.path.join(ROOT, "kernels", "lms.py"))
