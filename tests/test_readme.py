@@ -14,3 +14,26 @@ def test_ci_runs_the_readme_quick_start():
     ci = open(os.path.join(ROOT, ".ci", "run")).read().splitlines()
     for command in commands:
         assert command in ci, f"README command not in .ci/run: {command}"
+
+
+def test_readme_links_to_docs_that_exist():
+    readme = open(os.path.join(ROOT, "README.md")).read()
+    links = set(re.findall(r"\]\((docs/[^)]+)\)", readme))
+    assert links, "the README links to docs/"
+    for link in links:
+        assert os.path.exists(os.path.join(ROOT, link)), link
+
+
+def test_readme_command_lines_parse():
+    """Every `nuc-warp ...` line of the README's command-line block uses options
+    the CLI has (a renamed or removed option fails here)."""
+    import shlex
+
+    from nuc_warp.cli import build_parser
+
+    readme = open(os.path.join(ROOT, "README.md")).read()
+    block = re.search(r"## Command line.*?```bash\n(.*?)```", readme, re.S).group(1)
+    commands = [line.split("#")[0].strip() for line in block.splitlines() if line.startswith("nuc-warp ")]
+    assert len(commands) >= 8
+    for command in commands:
+        build_parser().parse_args(shlex.split(command)[1:])
