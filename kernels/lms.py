@@ -12,23 +12,34 @@ Window: ``radius`` r gives the (2r+1)x(2r+1) box including the centre, or, with
 ``cross``, the 4r pixels on the row and the column through the centre,
 centre excluded (r = 1 is Scribner's 4-neighbour mean). At the borders the
 mean is taken over the window pixels inside the image. With the adaptive step
-``eta = step / (1 + var)``, ``var`` is the variance of the raw frame over the
-window plus the centre.
+``eta = step / (1 + var * inv_var)``, ``var`` is the variance of the raw frame
+over the window plus the centre (normalised units^2) and ``inv_var`` = 1/s^2
+for the reference deviation s (normalised units; the driver's default 1/255 is
+one grey level of an 8-bit image, the units of Torres et al.'s K/(1 + var)).
+
+Gated LMS (Hardie et al., Opt. Express 17, 14918 (2009)): with ``gate`` > 0 a
+pixel's g and o change only where ``|y - last| > gate`` (normalised units),
+``last`` the pixel's raw value at its last update, which such an update sets;
+elsewhere they are copied. ``last`` is read and written in place (only the
+pixel itself reads it), so it needs no ping-pong buffer.
 
 Several kernels compute the same step (tests hold each to NumPy):
 
-* ``update_lms_pixels``: one thread per pixel, any radius.
+* ``update_lms_pixels``: one thread per pixel, any radius; gate.
 * ``STRIPS_KERNELS[(cross, adaptive)]`` (``update_lms_3x3_strips_*``): the
   CUDA path for 3x3 windows when W % 4 == 0: a strip of 4 columns x
   ``rows_per_thread`` rows per thread, 16-byte loads and stores, the window
   sliding down the rows in registers; one kernel per window kind.
 * ``update_lms_3x3``: one thread per pixel, radius 1 unrolled, coalesced flat
-  indexing; ``update_lms_3x3_x4`` the same for 4 pixels of a row per thread
-  (the CUDA path when W % 4 != 0).
+  indexing; gate (the CUDA path of gated LMS). ``update_lms_3x3_x4`` the same
+  for 4 pixels of a row per thread (the CUDA path when W % 4 != 0), no gate.
 * ``update_lms_image``: one thread per image running vectorisable C++ row
   loops (a ``wp.func_native`` snippet), radius 1, for Warp's CPU backend,
   which runs a launch as one serial loop. Column sums of 3 rows are formed
-  once per column instead of recomputing 9 neighbours per pixel.
+  once per column instead of recomputing 9 neighbours per pixel; gate.
+
+The strips and x4 kernels take no gate: the driver (nuc_warp/lms.py,
+``GATED_KERNELS``) runs a gated step on a variant that has one.
 """
 
 import warp as wp
@@ -46,12 +57,23 @@ def in_window(di: int, dj: int, cross: int) -> bool:
 
 
 @wp.func
-def adapted_step(step: float, adaptive: int, sum_y: float, sum_yy: float, count: float) -> float:
+def adapted_step(step: float, adaptive: int, inv_var: float, sum_y: float, sum_yy: float, count: float) -> float:
     if adaptive == 0:
         return step
     mean_y = sum_y / count
     var_y = wp.max(sum_yy / count - mean_y * mean_y, 0.0)
-    return step / (1.0 + var_y)
+    return step / (1.0 + var_y * inv_var)
+
+
+@wp.func
+def gated_step(eta: float, y: float, gate: float, last: wp.array(dtype=wp.float32), p: int) -> float:
+    """eta where the gate is off or open (then ``last[p] = y``), else 0."""
+    if gate > 0.0:
+        if wp.abs(y - last[p]) > gate:
+            last[p] = y
+        else:
+            return 0.0
+    return eta
 
 
 @wp.kernel
@@ -66,6 +88,9 @@ def update_lms_pixels(
     cross: int,
     step: float,
     adaptive: int,
+    inv_var: float,
+    gate: float,
+    last: wp.array(dtype=wp.float32),
     gain_out: wp.array(dtype=wp.float32),
     offset_out: wp.array(dtype=wp.float32),
     corrected: wp.array(dtype=wp.float32),
@@ -80,7 +105,12 @@ def update_lms_pixels(
         height, width: image size H, W in pixels.
         radius, cross: the window (module docstring).
         step: eta, in 1/(normalised unit)^2 for g.
-        adaptive: non-zero for eta / (1 + local variance of the raw frame).
+        adaptive: non-zero for eta / (1 + inv_var * local variance of the raw
+            frame).
+        inv_var: 1/s^2, s the reference deviation in normalised units.
+        gate: gated-LMS threshold in normalised units (<= 0: off).
+        last: float32 (B*H*W,), the raw value at each pixel's last update,
+            read and written in place (only with gate > 0; else not read).
         gain_out, offset_out: g and o after the step, float32 (B*H*W,).
         corrected: x = g*y + o with the state before the step, float32, same
             layout and offset as ``frames``.
@@ -119,7 +149,7 @@ def update_lms_pixels(
     n_var = count + 1.0
     if cross == 0:
         n_var = count
-    eta = adapted_step(step, adaptive, sum_y, sum_yy, n_var)
+    eta = gated_step(adapted_step(step, adaptive, inv_var, sum_y, sum_yy, n_var), y, gate, last, p)
     err = x - total / wp.max(count, 1.0)
     gain_out[p] = g - eta * err * y
     offset_out[p] = o - eta * err
@@ -144,6 +174,9 @@ def update_lms_3x3(
     cross: int,
     step: float,
     adaptive: int,
+    inv_var: float,
+    gate: float,
+    last: wp.array(dtype=wp.float32),
     gain_out: wp.array(dtype=wp.float32),
     offset_out: wp.array(dtype=wp.float32),
     corrected: wp.array(dtype=wp.float32),
@@ -187,7 +220,8 @@ def update_lms_3x3(
             n_var = count + 1.0
             sum_y += y
             sum_yy += y * y
-        eta = adapted_step(step, adaptive, sum_y, sum_yy, n_var)
+        eta = adapted_step(step, adaptive, inv_var, sum_y, sum_yy, n_var)
+    eta = gated_step(eta, y, gate, last, p)
     err = x - total / count
     gain_out[p] = g - eta * err * y
     offset_out[p] = o - eta * err
@@ -208,11 +242,12 @@ def update_lms_3x3_x4(
     cross: int,
     step: float,
     adaptive: int,
+    inv_var: float,
     gain_out: wp.array(dtype=wp.float32),
     offset_out: wp.array(dtype=wp.float32),
     corrected: wp.array(dtype=wp.float32),
 ):
-    """``update_lms_3x3`` for 4 consecutive pixels of a row per thread; launch
+    """``update_lms_3x3`` (no gate) for 4 consecutive pixels of a row per thread; launch
     over B*H*ceil(W/4). The 3 rows x 6 columns around the 4 pixels are
     corrected once (18 corrections for 4 pixels instead of 36), which halves
     the cached loads and the index arithmetic per pixel."""
@@ -272,7 +307,7 @@ def update_lms_3x3_x4(
                 sum_y = wc[k] * yc[k] + wc[k + 2] * yc[k + 2] + cy[k + 1]
                 sum_yy = wc[k] * yc[k] * yc[k] + wc[k + 2] * yc[k + 2] * yc[k + 2] + cyy[k + 1]
                 n_var = count + 1.0
-            eta = adapted_step(step, adaptive, sum_y, sum_yy, n_var)
+            eta = adapted_step(step, adaptive, inv_var, sum_y, sum_yy, n_var)
             x = xc[k + 1]
             y = yc[k + 1]
             err = x - total / count
@@ -282,14 +317,14 @@ def update_lms_3x3_x4(
 
 
 # The step size in C++ (``adapted_step``), shared by the CPU and CUDA snippets:
-# eta, or eta / (1 + var) with var the variance from the window's sums of y
-# and y^2 over n pixels.
+# eta, or eta / (1 + var * inv_var) with var the variance from the window's
+# sums of y and y^2 over n pixels.
 LMS_STEP_CPP = r"""
     auto lms_eta = [&](float sy, float syy, float n) {
         if (!adaptive) return step;
         const float mean = sy / n;
         const float v = syy / n - mean * mean;
-        return step / (1.0f + (v > 0.0f ? v : 0.0f));
+        return step / (1.0f + (v > 0.0f ? v : 0.0f) * inv_var);
     };
 """
 
@@ -303,6 +338,7 @@ LMS_STEP_CPP = r"""
 # ``update`` lambda, interior columns a branch-free loop.
 LMS_IMAGE_CPP = LMS_STEP_CPP + r"""
     const int W = width;
+    const bool gated = gate > 0.0f;
     for (int i = 0; i < height; ++i) {
         const long row = ((long)image * height + i) * W;
         const float* __restrict yc = frames.data + frame_offset + row;
@@ -323,6 +359,7 @@ LMS_IMAGE_CPP = LMS_STEP_CPP + r"""
         float* __restrict go = gain_out.data + row;
         float* __restrict oo = offset_out.data + row;
         float* __restrict xo = corrected.data + frame_offset + row;
+        float* __restrict ls = gated ? last.data + row : nullptr;
         for (int j = 0; j < W; ++j) {
             const float x = gc[j] * yc[j] + oc[j];
             xs[j] = x;
@@ -349,7 +386,11 @@ LMS_IMAGE_CPP = LMS_STEP_CPP + r"""
                 if (adaptive) { sy = wl * cy[jl] + cy[j] + wr * cy[jr];
                                 syy = wl * cyy[jl] + cyy[j] + wr * cyy[jr]; n = count; }
             }
-            const float eta = lms_eta(sy, syy, n);
+            float eta = lms_eta(sy, syy, n);
+            if (gated) {  // gated LMS: update where |y - last| > gate
+                if (fabsf(yc[j] - ls[j]) > gate) ls[j] = yc[j];
+                else eta = 0.0f;
+            }
             const float x = xs[j];
             const float err = x - total / count;
             go[j] = gc[j] - eta * err * yc[j];
@@ -357,7 +398,7 @@ LMS_IMAGE_CPP = LMS_STEP_CPP + r"""
             xo[j] = x;
         };
         update(0, 0, W > 1 ? 1 : 0, 0.0f, W > 1 ? 1.0f : 0.0f);
-        if (adaptive) {
+        if (adaptive || gated) {
             for (int j = 1; j < W - 1; ++j) update(j, j - 1, j + 1, 1.0f, 1.0f);
         } else if (cross) {
             // interior, fixed step: a branch-free loop the compiler vectorises
@@ -395,6 +436,9 @@ def lms_image_cpp(
     cross: int,
     step: float,
     adaptive: int,
+    inv_var: float,
+    gate: float,
+    last: wp.array(dtype=wp.float32),
     image: int,
     scratch: wp.array(dtype=wp.float32),
     gain_out: wp.array(dtype=wp.float32),
@@ -414,6 +458,9 @@ def update_lms_image(
     cross: int,
     step: float,
     adaptive: int,
+    inv_var: float,
+    gate: float,
+    last: wp.array(dtype=wp.float32),
     scratch: wp.array(dtype=wp.float32),
     gain_out: wp.array(dtype=wp.float32),
     offset_out: wp.array(dtype=wp.float32),
@@ -423,8 +470,8 @@ def update_lms_image(
     (launch over B), for the CPU. ``scratch``: float32 (4*B*W,). Other
     arguments as in ``update_lms_pixels``."""
     image = wp.tid()
-    lms_image_cpp(frames, frame_offset, gain_in, offset_in, height, width, cross, step, adaptive, image, scratch,
-                  gain_out, offset_out, corrected)
+    lms_image_cpp(frames, frame_offset, gain_in, offset_in, height, width, cross, step, adaptive, inv_var, gate, last,
+                  image, scratch, gain_out, offset_out, corrected)
 
 
 # The CUDA path: 4 columns x ``rows_per_thread`` rows per thread, 16-byte
@@ -532,6 +579,7 @@ def _strips_kernel(cross: bool, adaptive: bool):
         height: int,
         width: int,
         step: float,
+        inv_var: float,
         rows_per_thread: int,
         thread: int,
         gain_out: wp.array(dtype=wp.float32),
@@ -550,6 +598,7 @@ def _strips_kernel(cross: bool, adaptive: bool):
         height: int,
         width: int,
         step: float,
+        inv_var: float,
         rows_per_thread: int,
         gain_out: wp.array(dtype=wp.float32),
         offset_out: wp.array(dtype=wp.float32),
@@ -561,8 +610,8 @@ def _strips_kernel(cross: bool, adaptive: bool):
         16-byte aligned and ``frame_offset`` % 4 == 0
         (nuc_warp.estimator.strips_fit); other arguments as in
         ``update_lms_pixels``."""
-        native(frames, frame_offset, gain_in, offset_in, height, width, step, rows_per_thread, wp.tid(), gain_out,
-               offset_out, corrected)
+        native(frames, frame_offset, gain_in, offset_in, height, width, step, inv_var, rows_per_thread, wp.tid(),
+               gain_out, offset_out, corrected)
 
     return wp.kernel(update_lms_3x3_strips, name=f"update_lms_3x3_strips_{tag}")
 

@@ -11,6 +11,30 @@ from .kernels import lms as lms_kernels
 NEIGHBOURHOODS = ("box", "cross")
 
 
+# Step bound. Linearised for one frame, the update moves the corrected frame
+# by dx = -eta*D*(I - A)*x, A the window mean (a row-stochastic operator) and
+# D = diag(1 + y^2) (dx_i = dg_i*y_i + do_i = -eta*E_i*(y_i^2 + 1)). The step
+# is stable while eta*lambda_max(D(I - A)) < 2, and lambda_max(D(I - A)) <=
+# max(1 + y^2) * lambda_max(I - A) (A = C^-1 K with K symmetric, C the window
+# counts: a Rayleigh quotient). On normalised frames y <= 1, so max(1 + y^2)
+# = 2. lambda_max(I - A): 4/3 for the 3x3 box (the mode alternating along one
+# axis, constant along the other; the borders only lower it), and at most 2
+# for any window (the eigenvalues of a mean are >= -1), which the 3x3 cross
+# reaches (the checkerboard). Hence eta < 2/(2 * 4/3) = 0.75 for the 3x3 box
+# and eta < 2/(2 * 2) = 0.5 for every other window. The adaptive step and the
+# gate only lower eta, so the bound holds for them too.
+MAX_Y = 1.0  # normalised frames: counts / full scale
+
+
+def step_bound(window: int, neighbourhood: str) -> float:
+    """The largest stable LMS step (exclusive) for frames with 0 <= y <= 1."""
+    spectral_radius = 4.0 / 3.0 if (window == 3 and neighbourhood == "box") else 2.0
+    return 2.0 / ((1.0 + MAX_Y * MAX_Y) * spectral_radius)
+
+
+ADAPTIVE_SCALE = 1.0 / 255.0  # one grey level of an 8-bit image, in normalised units
+
+
 class LMSEstimator(Estimator):
     """Per-frame LMS: ``x = g*y + o``, ``E = x - mean_window(x)``,
     ``g -= eta*E*y``, ``o -= eta*E``; g = 1, o = 0 at start.
@@ -18,89 +42,139 @@ class LMSEstimator(Estimator):
     Args:
         batch, height, width, device, sample_every: see ``Estimator``.
         step: eta, for frames in normalised units (counts / full scale), so it
-            does not depend on the bit depth.
+            does not depend on the bit depth; in (0, ``step_bound``): 0.75 for
+            the 3x3 box, 0.5 for other windows (stable for 0 <= y <= 1).
         window: odd window size k (k x k box, or the cross of arm (k-1)/2).
         neighbourhood: ``box`` (k x k including the centre) or ``cross``
             (row and column through the centre, centre excluded; k = 3 is the
             4-neighbour mean).
-        adaptive: use ``eta / (1 + var)``, var the raw frame's local variance.
+        adaptive: use ``eta / (1 + var / adaptive_scale^2)``, var the raw
+            frame's local variance (window plus centre, normalised units^2).
+        adaptive_scale: the local standard deviation, normalised units, at
+            which the adaptive step is halved; default 1/255 (one grey level of
+            an 8-bit image, the units of Torres et al.'s K/(1 + var)).
+        gate: gated LMS (Hardie et al. 2009), normalised units: a pixel's g and
+            o change only on frames where its raw value differs by more than
+            ``gate`` from its value at its last update (the first frame is the
+            first reference); 0 (default) updates every frame.
 
     Attributes:
         gain, offset: g, o after the last step, wp.array float32 (B*H*W,).
+        last_update: with a gate, each pixel's raw value at its last update,
+            wp.array float32 (B*H*W,), normalised units.
         kernel: the kernel variant (``KERNELS``, default ``default_kernel``);
-            tests and bench/ set it to compare variants.
+            tests and bench/ set it to compare variants. A gated step runs on
+            a variant in ``GATED_KERNELS`` (``3x3`` for the others).
         rows_per_thread: strip height of the "strips" kernel (estimator.strip_rows).
     """
 
     method = "lms"
 
     def __init__(self, batch, height, width, device=None, *, step: float = 0.05, window: int = 3,
-                 neighbourhood: str = "box", adaptive: bool = False, sample_every: int = 0):
+                 neighbourhood: str = "box", adaptive: bool = False, adaptive_scale: float = ADAPTIVE_SCALE,
+                 gate: float = 0.0, sample_every: int = 0):
         super().__init__(batch, height, width, device, sample_every)
-        if not (step > 0 and step < 2):
-            raise InputError(f"LMS step must be in (0, 2), got {step}")
         if window < 3 or window % 2 == 0:
             raise InputError(f"LMS window must be an odd size >= 3, got {window}")
         if neighbourhood not in NEIGHBOURHOODS:
             raise InputError(f"neighbourhood must be one of {NEIGHBOURHOODS}, got '{neighbourhood}'")
+        bound = step_bound(window, neighbourhood)
+        if not (step > 0 and step < bound):
+            raise InputError(f"LMS step must be in (0, {bound:g}) for the {window}x{window} {neighbourhood} window "
+                             f"(stable for frames in normalised units), got {step}")
         if window > min(height, width):
             raise InputError(f"LMS window {window} is larger than the {height}x{width} frame")
+        if not adaptive_scale > 0 or adaptive_scale == float("inf"):
+            raise InputError(f"LMS adaptive scale must be a positive number, got {adaptive_scale}")
+        if not gate >= 0 or gate == float("inf"):
+            raise InputError(f"LMS gate must be >= 0 (0: off), got {gate}")
         self.step_size = float(step)
         self.window = int(window)
         self.neighbourhood = neighbourhood
         self.adaptive = bool(adaptive)
+        self.adaptive_scale = float(adaptive_scale)
+        self.gate = float(gate)
         n = self.num_pixels
         self.gain = wp.ones(n, dtype=wp.float32, device=self.device)
         self.offset = wp.zeros(n, dtype=wp.float32, device=self.device)
         self._gain_next = wp.empty(n, dtype=wp.float32, device=self.device)
         self._offset_next = wp.empty(n, dtype=wp.float32, device=self.device)
+        # the gate's reference frame, updated in place; a placeholder when ungated
+        self.last_update = wp.zeros(n if self.gate else 1, dtype=wp.float32, device=self.device)
+        if self.gate:
+            self.state_arrays = Estimator.state_arrays + ("last_update",)
         self.kernel = default_kernel(self.device, self.window, width)
         self.rows_per_thread = strip_rows(self.num_pixels)  # the "strips" kernel: rows per CUDA thread
         self._scratch = wp.empty(4 * batch * width, dtype=wp.float32, device=self.device)  # "image" rows
 
     @property
     def parameters(self) -> dict:
-        return {"step": self.step_size, "window": self.window, "neighbourhood": self.neighbourhood,
-                "adaptive": self.adaptive}
+        params = {"step": self.step_size, "window": self.window, "neighbourhood": self.neighbourhood,
+                  "adaptive": self.adaptive}
+        if self.adaptive:
+            params["adaptive_scale"] = self.adaptive_scale
+        if self.gate:
+            params["gate"] = self.gate
+        return params
 
     def graph_safe(self, num_frames):
         # an even number of ping-pong swaps leaves the state where it started
-        return not self.observers and not self.sample_every and num_frames % 2 == 0
+        # (last_update is written in place); a gated run's first frame seeds
+        # last_update from the host, so that chunk runs eagerly
+        first = self.gate and self.frames_seen == 0
+        return not self.observers and not self.sample_every and num_frames % 2 == 0 and not first
+
+    def step_kernel(self, frame_offset, frames, corrected) -> str:
+        """The variant that runs this step: ``kernel``, or the one that can."""
+        kernel = self.kernel
+        if kernel not in KERNELS:
+            raise InputError(f"unknown LMS kernel '{kernel}': expected one of {', '.join(KERNELS)}")
+        if kernel != "pixels" and self.window != 3:
+            raise InputError(f"LMS kernel '{kernel}' serves the 3x3 window only, got window {self.window}")
+        if kernel == "strips" and not strips_fit(self.width, frame_offset, frames, corrected, self.gain,
+                                                 self.offset, self._gain_next, self._offset_next):
+            kernel = "3x3_x4"  # e.g. frames in a buffer that is not 16-byte aligned
+        if self.gate and kernel not in GATED_KERNELS:
+            kernel = "3x3"
+        return kernel
 
     def step(self, frames, frame_offset, corrected):
         cross = int(self.neighbourhood == "cross")
         state = [self.gain, self.offset]
         outputs = [self._gain_next, self._offset_next, corrected]
-        common = [self.height, self.width, cross, self.step_size, int(self.adaptive)]
-        kernel = self.kernel
-        if kernel == "strips" and not strips_fit(self.width, frame_offset, frames, corrected, *state, *outputs[:2]):
-            kernel = "3x3_x4"  # e.g. frames in a buffer that is not 16-byte aligned
+        inv_var = 1.0 / (self.adaptive_scale * self.adaptive_scale)
+        gating = [self.gate, self.last_update]
+        common = [self.height, self.width, cross, self.step_size, int(self.adaptive), inv_var]
+        if self.gate and self.frames_seen == 0:  # the first frame is the gate's first reference
+            wp.copy(self.last_update, frames, 0, frame_offset, self.num_pixels)
+        kernel = self.step_kernel(frame_offset, frames, corrected)
         if kernel == "image":
             wp.launch(lms_kernels.update_lms_image, self.batch,
-                      inputs=[frames, frame_offset, *state, *common, self._scratch], outputs=outputs,
+                      inputs=[frames, frame_offset, *state, *common, *gating, self._scratch], outputs=outputs,
                       device=self.device)
         elif kernel == "strips":
             k = self.rows_per_thread
             wp.launch(lms_kernels.STRIPS_KERNELS[(bool(cross), self.adaptive)],
                       self.batch * (-(-self.height // k)) * (self.width // 4),
-                      inputs=[frames, frame_offset, *state, self.height, self.width, self.step_size, k],
+                      inputs=[frames, frame_offset, *state, self.height, self.width, self.step_size, inv_var, k],
                       outputs=outputs, device=self.device)
         elif kernel == "3x3_x4":
             wp.launch(lms_kernels.update_lms_3x3_x4, self.batch * self.height * ((self.width + 3) // 4),
                       inputs=[frames, frame_offset, *state, *common], outputs=outputs, device=self.device)
         elif kernel == "3x3":
-            wp.launch(lms_kernels.update_lms_3x3, self.num_pixels, inputs=[frames, frame_offset, *state, *common],
-                      outputs=outputs, device=self.device)
+            wp.launch(lms_kernels.update_lms_3x3, self.num_pixels,
+                      inputs=[frames, frame_offset, *state, *common, *gating], outputs=outputs, device=self.device)
         else:
             wp.launch(lms_kernels.update_lms_pixels, self.num_pixels,
                       inputs=[frames, frame_offset, *state, self.height, self.width, self.window // 2, cross,
-                              self.step_size, int(self.adaptive)],
+                              self.step_size, int(self.adaptive), inv_var, *gating],
                       outputs=outputs, device=self.device)
         self.gain, self._gain_next = self._gain_next, self.gain
         self.offset, self._offset_next = self._offset_next, self.offset
 
 
 KERNELS = ("image", "strips", "3x3_x4", "3x3", "pixels")
+GATED_KERNELS = ("image", "3x3", "pixels")  # the variants with a gate
 
 
 def default_kernel(device, window: int, width: int) -> str:

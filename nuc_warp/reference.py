@@ -28,20 +28,34 @@ def window_sum(image: np.ndarray, radius: int, cross: bool = False) -> tuple:
     return total, count
 
 
-def lms_step(y, gain, offset, step, radius=1, cross=False, adaptive=False):
-    """One LMS step (kernels/lms.py). Returns (gain', offset', corrected)."""
+def lms_step(y, gain, offset, step, radius=1, cross=False, adaptive=False, adaptive_scale=1.0 / 255.0, gate=0.0,
+             last=None):
+    """One LMS step (kernels/lms.py). Returns (gain', offset', corrected), and
+    last' too when ``last`` is given.
+
+    ``adaptive``: eta / (1 + var / adaptive_scale^2), var the raw frame's
+    variance over the window plus the centre. ``gate`` > 0 with ``last`` (the
+    raw frame at each pixel's last update): gated LMS, the update only where
+    ``|y - last| > gate``, which then sets ``last = y``.
+    """
     x = gain * y + offset
     total, count = window_sum(x, radius, cross)
     err = x - total / count
-    eta = step
+    eta = np.full_like(y, step)
     if adaptive:
         sy, n = window_sum(y, radius, cross)
         syy, _ = window_sum(y * y, radius, cross)
         if cross:
             sy, syy, n = sy + y, syy + y * y, n + 1
         mean = sy / n
-        eta = step / (1.0 + np.maximum(syy / n - mean * mean, 0.0))
-    return gain - eta * err * y, offset - eta * err, x
+        inv_var = np.float32(1.0 / (adaptive_scale * adaptive_scale))
+        eta = step / (1.0 + np.maximum(syy / n - mean * mean, 0.0) * inv_var)
+    if last is None:
+        return gain - eta * err * y, offset - eta * err, x
+    open_ = np.abs(y - last) > np.asarray(gate, y.dtype) if gate > 0 else np.ones(y.shape, bool)
+    eta = np.where(open_, eta, 0).astype(y.dtype)
+    last = np.where(open_, y, last) if gate > 0 else last
+    return gain - eta * err * y, offset - eta * err, x, last
 
 
 def lms_step_fast(y, gain, offset, step):

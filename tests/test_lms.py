@@ -6,7 +6,7 @@ import warp as wp
 
 from nuc_warp import LMSEstimator
 from nuc_warp.estimator import collect_history, strips_fit, to_device_frames
-from nuc_warp.lms import default_kernel
+from nuc_warp.lms import GATED_KERNELS, default_kernel
 from nuc_warp.metrics import mean_psnr, roughness_numpy
 from nuc_warp.reference import lms_step, lms_step_fast
 from nuc_warp.simulate import simulate_sequence
@@ -14,15 +14,35 @@ from nuc_warp.simulate import simulate_sequence
 RTOL = 1e-5  # float32 kernels vs float32 NumPy over several frames
 
 
-def run_reference(frames, step, radius, cross, adaptive):
+ADAPTIVE_SCALE = 0.2  # frames uniform in [0.1, 0.9]: local deviations ~0.2, so the adaptive step acts
+GATE = 0.05
+
+
+def run_reference(frames, step, radius, cross, adaptive, gate=0.0):
     n, b, h, w = frames.shape
     g = np.ones((b, h, w), np.float32)
     o = np.zeros((b, h, w), np.float32)
+    last = frames[0].copy()  # the gate's first reference: the first frame
     out = []
     for t in range(n):
-        g, o, x = lms_step(frames[t], g, o, np.float32(step), radius, cross, adaptive)
+        g, o, x, last = lms_step(frames[t], g, o, np.float32(step), radius, cross, adaptive, ADAPTIVE_SCALE, gate,
+                                 last)
         out.append(x)
     return g, o, np.stack(out)
+
+
+def gated_frames(rng, n, b, h, w):
+    """Frames whose pixels keep their level up to noise of +-GATE/4, or jump
+    by more than 2*GATE (40 % of the pixels per frame): no change near the
+    threshold, where float32 rounding would decide."""
+    level = rng.uniform(0.3, 0.7, (b, h, w))
+    frames = []
+    for t in range(n):
+        if t:
+            jump = rng.uniform(0, 1, (b, h, w)) < 0.4
+            level = level + jump * rng.choice([-1, 1], (b, h, w)) * rng.uniform(2 * GATE, 0.1, (b, h, w))
+        frames.append(level + rng.uniform(-GATE / 4, GATE / 4, (b, h, w)))
+    return np.stack(frames).astype(np.float32)
 
 
 def assert_rel(actual, expected, rtol=RTOL):
@@ -45,24 +65,60 @@ def test_lms_kernel_matches_numpy(device, rng, kernel, window, neighbourhood, ad
     if kernel == "strips":
         w = 20  # the vector-load kernel needs W % 4 == 0
     frames = rng.uniform(0.1, 0.9, (n, b, h, w)).astype(np.float32)
-    est = LMSEstimator(b, h, w, device, step=0.2, window=window, neighbourhood=neighbourhood, adaptive=adaptive)
+    est = LMSEstimator(b, h, w, device, step=0.2, window=window, neighbourhood=neighbourhood, adaptive=adaptive,
+                       adaptive_scale=ADAPTIVE_SCALE)
     est.kernel = kernel
     est.rows_per_thread = 4  # strips of 4, 4 and 3 rows
     check_against_reference(est, frames, window, neighbourhood, adaptive)
 
 
-def check_against_reference(est, frames, window, neighbourhood, adaptive):
+GATED_CASES = [(k, *win) for k in GATED_KERNELS for win in WINDOWS if k == "pixels" or win[0] == 3]
+
+
+@pytest.mark.parametrize("kernel,window,neighbourhood,adaptive", GATED_CASES)
+def test_gated_lms_kernel_matches_numpy(device, rng, kernel, window, neighbourhood, adaptive):
+    if kernel == "image" and not wp.get_device(device).is_cpu:
+        pytest.skip("the per-image kernel is the CPU path")
+    n, b, h, w = 6, 2, 11, 17
+    frames = gated_frames(rng, n, b, h, w)
+    est = LMSEstimator(b, h, w, device, step=0.2, window=window, neighbourhood=neighbourhood, adaptive=adaptive,
+                       adaptive_scale=ADAPTIVE_SCALE, gate=GATE)
+    est.kernel = kernel
+    g_ref, _, _ = check_against_reference(est, frames, window, neighbourhood, adaptive, GATE)
+    # the gate acted: some pixels kept g = 1 where the ungated step moved them all
+    np.testing.assert_array_equal(est.last_update.numpy().reshape(b, h, w) != frames[0], g_ref != 1.0)
+    assert 0.05 < (g_ref == 1.0).mean() < 0.5
+    g_plain, _, _ = run_reference(frames, 0.2, window // 2, neighbourhood == "cross", adaptive)
+    assert (g_plain == 1.0).mean() < 0.01
+
+
+@pytest.mark.parametrize("kernel", ["strips", "3x3_x4"])
+def test_gated_step_runs_on_a_variant_with_a_gate(device, rng, kernel):
+    """Variants without a gate hand a gated step to ``3x3``, never ignore it."""
+    frames = gated_frames(rng, 6, 1, 8, 12)
+    est = LMSEstimator(1, 8, 12, device, step=0.2, gate=GATE)
+    est.kernel = kernel
+    device_frames = to_device_frames(frames, device)
+    assert est.step_kernel(0, device_frames, device_frames) == "3x3"
+    check_against_reference(est, frames, 3, "box", False, GATE)
+
+
+def check_against_reference(est, frames, window, neighbourhood, adaptive, gate=0.0):
     n, b, h, w = frames.shape
     device_frames = to_device_frames(frames, est.device)
-    if est.kernel == "strips":  # the kernel must not fall back to 3x3_x4
+    if est.kernel == "strips" and not gate:  # the kernel must not fall back to 3x3_x4
         assert strips_fit(w, 0, device_frames, est.gain, est.offset, est._gain_next, est._offset_next)
     corrected = est.process(device_frames).numpy().reshape(n, b, h, w)
-    g_ref, o_ref, x_ref = run_reference(frames, 0.2, window // 2, neighbourhood == "cross", adaptive)
+    g_ref, o_ref, x_ref = run_reference(frames, 0.2, window // 2, neighbourhood == "cross", adaptive, gate)
     assert_rel(corrected, x_ref)
     assert_rel(est.gain.numpy().reshape(b, h, w), g_ref)
     assert_rel(est.offset.numpy().reshape(b, h, w), o_ref)
     # the state actually moved: the test would catch a kernel that does nothing
     assert np.abs(o_ref).max() > 1e-2
+    if adaptive:  # the adaptive step acts: the result differs from the fixed step's
+        g_fixed, _, _ = run_reference(frames, 0.2, window // 2, neighbourhood == "cross", False, gate)
+        assert np.abs(g_fixed - g_ref).max() > 0.2 * np.abs(g_fixed - 1.0).max()
+    return g_ref, o_ref, x_ref
 
 
 @pytest.mark.parametrize("shape,rows_per_thread", [((2, 4, 4), 1), ((1, 9, 8), 16), ((2, 13, 12), 5)])
@@ -71,7 +127,8 @@ def test_strips_kernel_at_any_strip_height(device, rng, shape, rows_per_thread, 
     """One quad per row (W = 4), one strip taller than the image, uneven strips."""
     b, h, w = shape
     frames = rng.uniform(0.1, 0.9, (5, b, h, w)).astype(np.float32)
-    est = LMSEstimator(b, h, w, device, step=0.2, neighbourhood=neighbourhood, adaptive=adaptive)
+    est = LMSEstimator(b, h, w, device, step=0.2, neighbourhood=neighbourhood, adaptive=adaptive,
+                       adaptive_scale=ADAPTIVE_SCALE)
     est.kernel, est.rows_per_thread = "strips", rows_per_thread
     check_against_reference(est, frames, 3, neighbourhood, adaptive)
 

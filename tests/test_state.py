@@ -8,6 +8,7 @@ from nuc_warp.estimator import to_device_frames
 
 METHODS = {
     "lms": (LMSEstimator, {"step": 0.05}),
+    "lms_gated": (LMSEstimator, {"step": 0.05, "gate": 0.2}),
     "rls": (RLSEstimator, {}),
     "statistical": (StatisticalEstimator, {"block": 6}),
 }
@@ -29,7 +30,7 @@ def test_restored_estimator_continues_bit_for_bit(device, rng, method):
 
     np.testing.assert_array_equal(np.concatenate([out_first, out_rest]), out_whole)
     assert resumed.frames_seen == whole.frames_seen == 20
-    for name in cls.state_arrays:
+    for name in whole.state_arrays:
         np.testing.assert_array_equal(getattr(resumed, name).numpy(), getattr(whole, name).numpy())
     assert not np.array_equal(whole.gain.numpy(), np.ones(2 * 12 * 16, np.float32))  # the state moved
 
