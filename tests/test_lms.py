@@ -6,7 +6,8 @@ import warp as wp
 
 from nuc_warp import LMSEstimator
 from nuc_warp.estimator import collect_history, strips_fit, to_device_frames
-from nuc_warp.lms import GATED_KERNELS, default_kernel
+from nuc_warp import InputError
+from nuc_warp.lms import GATED_KERNELS, default_kernel, step_bound
 from nuc_warp.metrics import mean_psnr, roughness_numpy
 from nuc_warp.reference import lms_step, lms_step_fast
 from nuc_warp.simulate import simulate_sequence
@@ -190,8 +191,66 @@ def test_lms_removes_fixed_pattern_noise_on_a_moving_scene(device):
 
 
 def test_bad_parameters_are_refused():
-    from nuc_warp import InputError
-
-    for kw in ({"step": 0.0}, {"window": 4}, {"neighbourhood": "ring"}, {"window": 99}):
+    for kw in ({"step": 0.0}, {"window": 4}, {"neighbourhood": "ring"}, {"window": 99}, {"gate": -0.1},
+               {"adaptive_scale": 0.0}, {"step": 1.9}):
         with pytest.raises(InputError):
             LMSEstimator(1, 16, 16, "cpu", **kw)
+
+
+BOUND_WINDOWS = [(3, "box", 0.75), (3, "cross", 0.5), (5, "box", 0.5), (5, "cross", 0.5)]
+
+
+@pytest.mark.parametrize("window,neighbourhood,bound", BOUND_WINDOWS)
+def test_step_bound_is_the_accepted_range(window, neighbourhood, bound):
+    assert step_bound(window, neighbourhood) == bound
+    LMSEstimator(1, 16, 16, "cpu", step=bound * 0.999, window=window, neighbourhood=neighbourhood)
+    for step in (bound, bound * 1.001, 2.0):
+        with pytest.raises(InputError, match=rf"LMS step must be in \(0, {bound:g}\)"):
+            LMSEstimator(1, 16, 16, "cpu", step=step, window=window, neighbourhood=neighbourhood)
+
+
+def spread(frames):
+    """Largest deviation of a frame (..., H, W) from its mean, per frame."""
+    return np.abs(frames - frames.mean(axis=(-2, -1), keepdims=True)).max(axis=(-2, -1)).ravel()
+
+
+@pytest.mark.parametrize("adaptive", [False, True])
+@pytest.mark.parametrize("window,neighbourhood,bound", BOUND_WINDOWS)
+def test_steps_below_the_bound_converge_on_frames_up_to_one(device, rng, window, neighbourhood, bound, adaptive):
+    """The worst case of the bound: y close to 1 (the factor 1 + y^2 near 2),
+    a static frame whose error holds every spatial mode, the fastest of which
+    flips sign each frame. At 0.98 of the bound every mode decays; at 1.02
+    of it (set past the check) the fixed step diverges with the 3x3 windows,
+    where the bound is tight."""
+    h, w, n = 24, 32, 1500
+    frames = np.repeat(1.0 - 0.01 * rng.uniform(0, 1, (1, 1, h, w)), n, 0).astype(np.float32)
+    est = LMSEstimator(1, h, w, device, step=0.98 * bound, window=window, neighbourhood=neighbourhood,
+                       adaptive=adaptive)
+    out = est.process(to_device_frames(frames, device)).numpy().reshape(frames.shape)
+    assert np.isfinite(out).all()
+    s = spread(out)
+    assert s[-1] < 1e-2 * s[0] and s[-1] <= s[-500], (s[0], s[-500], s[-1])  # down to float32 round-off
+    if window == 3 and not adaptive:  # (the adaptive step is smaller than the step)
+        est = LMSEstimator(1, h, w, device, step=0.5 * bound, window=window, neighbourhood=neighbourhood,
+                           adaptive=adaptive)
+        est.step_size = 1.02 * bound
+        out = est.process(to_device_frames(frames[:1000], device)).numpy().reshape(1000, h, w)
+        assert not np.isfinite(out[-1]).all() or spread(out)[-1] > 1e3 * s[0]
+
+
+@pytest.mark.parametrize("adaptive", [False, True])
+@pytest.mark.parametrize("window,neighbourhood,bound", BOUND_WINDOWS)
+def test_steps_below_the_bound_correct_a_moving_scene(device, window, neighbourhood, bound, adaptive):
+    """A panned scene with FPN, rescaled to fill [0, 1]: at 0.98 of the bound
+    the output stays finite and nearer the true scene than the raw frames."""
+    sim = simulate_sequence(600, 24, 32, gain_spread=0.05, offset_spread=0.05, drive_std=(0.0, 0.0), seed=3)
+    raw = sim.frames / sim.full_scale
+    lo, hi = raw.min(), raw.max()
+    frames = ((raw - lo) / (hi - lo)).astype(np.float32)
+    scene = (sim.scene - lo) / (hi - lo)
+    est = LMSEstimator(1, 24, 32, device, step=0.98 * bound, window=window, neighbourhood=neighbourhood,
+                       adaptive=adaptive)
+    out = est.process(to_device_frames(frames, device)).numpy().reshape(frames.shape)
+    assert np.isfinite(out).all()
+    last = slice(500, 600)
+    assert mean_psnr(out[last], scene[last]) > mean_psnr(frames[last], scene[last]) + 1.0
