@@ -14,8 +14,8 @@ centre excluded (r = 1 is Scribner's 4-neighbour mean). At the borders the
 mean is taken over the window pixels inside the image. With the adaptive step
 ``eta = step / (1 + var * inv_var)``, ``var`` is the variance of the raw frame
 over the window plus the centre (normalised units^2) and ``inv_var`` = 1/s^2
-for the reference deviation s (normalised units; the driver's default 1/255 is
-one grey level of an 8-bit image, the units of Torres et al.'s K/(1 + var)).
+for a reference deviation s (normalised units; by default the driver takes the
+first frame's median local deviation, so a typical pixel gets step/2).
 
 Gated LMS (Hardie et al., Opt. Express 17, 14918 (2009)): with ``gate`` > 0 a
 pixel's g and o change only where ``|y - last| > gate`` (normalised units),

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
+from . import reference
 from .errors import InputError
 from .estimator import Estimator, strip_rows, strips_fit
 from .kernels import lms as lms_kernels
@@ -32,7 +34,16 @@ def step_bound(window: int, neighbourhood: str) -> float:
     return 2.0 / ((1.0 + MAX_Y * MAX_Y) * spectral_radius)
 
 
-ADAPTIVE_SCALE = 1.0 / 255.0  # one grey level of an 8-bit image, in normalised units
+MIN_ADAPTIVE_SCALE = 1e-4  # normalised units: the reference deviation of a flat first frame
+
+
+def reference_deviation(frame: np.ndarray, radius: int, cross: bool) -> float:
+    """The adaptive step's default reference deviation: the square root of the
+    median, over the pixels of a frame (B, H, W) in normalised units, of the
+    local variance the step uses (window plus centre), at least
+    ``MIN_ADAPTIVE_SCALE``. Normalised units."""
+    median = float(np.median(reference.local_variance(frame.astype(np.float64), radius, cross)))
+    return max(float(np.sqrt(median)), MIN_ADAPTIVE_SCALE)
 
 
 class LMSEstimator(Estimator):
@@ -49,10 +60,14 @@ class LMSEstimator(Estimator):
             (row and column through the centre, centre excluded; k = 3 is the
             4-neighbour mean).
         adaptive: use ``eta / (1 + var / adaptive_scale^2)``, var the raw
-            frame's local variance (window plus centre, normalised units^2).
+            frame's local variance (window plus centre, normalised units^2):
+            the step shrinks where the scene has edges, which a fixed step
+            burns in as ghosts behind moving objects.
         adaptive_scale: the local standard deviation, normalised units, at
-            which the adaptive step is halved; default 1/255 (one grey level of
-            an 8-bit image, the units of Torres et al.'s K/(1 + var)).
+            which the adaptive step is halved; None (default): that of the
+            batch's first frame (``reference_deviation``: the median local
+            variance over its pixels), so a typical pixel gets eta/2 and an
+            edge much less, whatever the data's contrast.
         gate: gated LMS (Hardie et al. 2009), normalised units: a pixel's g and
             o change only on frames where its raw value differs by more than
             ``gate`` from its value at its last update (the first frame is the
@@ -71,7 +86,7 @@ class LMSEstimator(Estimator):
     method = "lms"
 
     def __init__(self, batch, height, width, device=None, *, step: float = 0.05, window: int = 3,
-                 neighbourhood: str = "box", adaptive: bool = False, adaptive_scale: float = ADAPTIVE_SCALE,
+                 neighbourhood: str = "box", adaptive: bool = False, adaptive_scale: float | None = None,
                  gate: float = 0.0, sample_every: int = 0):
         super().__init__(batch, height, width, device, sample_every)
         if window < 3 or window % 2 == 0:
@@ -84,7 +99,7 @@ class LMSEstimator(Estimator):
                              f"(stable for frames in normalised units), got {step}")
         if window > min(height, width):
             raise InputError(f"LMS window {window} is larger than the {height}x{width} frame")
-        if not adaptive_scale > 0 or adaptive_scale == float("inf"):
+        if adaptive_scale is not None and not 0 < adaptive_scale < float("inf"):
             raise InputError(f"LMS adaptive scale must be a positive number, got {adaptive_scale}")
         if not gate >= 0 or gate == float("inf"):
             raise InputError(f"LMS gate must be >= 0 (0: off), got {gate}")
@@ -92,7 +107,7 @@ class LMSEstimator(Estimator):
         self.window = int(window)
         self.neighbourhood = neighbourhood
         self.adaptive = bool(adaptive)
-        self.adaptive_scale = float(adaptive_scale)
+        self.adaptive_scale = None if adaptive_scale is None else float(adaptive_scale)
         self.gate = float(gate)
         n = self.num_pixels
         self.gain = wp.ones(n, dtype=wp.float32, device=self.device)
@@ -103,6 +118,8 @@ class LMSEstimator(Estimator):
         self.last_update = wp.zeros(n if self.gate else 1, dtype=wp.float32, device=self.device)
         if self.gate:
             self.state_arrays = Estimator.state_arrays + ("last_update",)
+        if self.adaptive:  # set from the first frame when not given
+            self.state_scalars = Estimator.state_scalars + ("adaptive_scale",)
         self.kernel = default_kernel(self.device, self.window, width)
         self.rows_per_thread = strip_rows(self.num_pixels)  # the "strips" kernel: rows per CUDA thread
         self._scratch = wp.empty(4 * batch * width, dtype=wp.float32, device=self.device)  # "image" rows
@@ -112,16 +129,17 @@ class LMSEstimator(Estimator):
         params = {"step": self.step_size, "window": self.window, "neighbourhood": self.neighbourhood,
                   "adaptive": self.adaptive}
         if self.adaptive:
-            params["adaptive_scale"] = self.adaptive_scale
+            params["adaptive_scale"] = self.adaptive_scale  # None until the first frame
         if self.gate:
             params["gate"] = self.gate
         return params
 
     def graph_safe(self, num_frames):
         # an even number of ping-pong swaps leaves the state where it started
-        # (last_update is written in place); a gated run's first frame seeds
-        # last_update from the host, so that chunk runs eagerly
-        first = self.gate and self.frames_seen == 0
+        # (last_update is written in place); the first frame seeds the gate's
+        # last_update and the adaptive step's reference from the host, so
+        # that chunk runs eagerly
+        first = (self.gate and self.frames_seen == 0) or (self.adaptive and self.adaptive_scale is None)
         return not self.observers and not self.sample_every and num_frames % 2 == 0 and not first
 
     def step_kernel(self, frame_offset, frames, corrected) -> str:
@@ -142,11 +160,15 @@ class LMSEstimator(Estimator):
         cross = int(self.neighbourhood == "cross")
         state = [self.gain, self.offset]
         outputs = [self._gain_next, self._offset_next, corrected]
-        inv_var = 1.0 / (self.adaptive_scale * self.adaptive_scale)
-        gating = [self.gate, self.last_update]
-        common = [self.height, self.width, cross, self.step_size, int(self.adaptive), inv_var]
         if self.gate and self.frames_seen == 0:  # the first frame is the gate's first reference
             wp.copy(self.last_update, frames, 0, frame_offset, self.num_pixels)
+        if self.adaptive and self.adaptive_scale is None:  # once: a host copy of the first frame
+            first = frames[frame_offset:frame_offset + self.num_pixels].numpy()
+            self.adaptive_scale = reference_deviation(first.reshape(self.batch, self.height, self.width),
+                                                      self.window // 2, bool(cross))
+        inv_var = 1.0 / (self.adaptive_scale * self.adaptive_scale) if self.adaptive else 0.0
+        gating = [self.gate, self.last_update]
+        common = [self.height, self.width, cross, self.step_size, int(self.adaptive), inv_var]
         kernel = self.step_kernel(frame_offset, frames, corrected)
         if kernel == "image":
             wp.launch(lms_kernels.update_lms_image, self.batch,

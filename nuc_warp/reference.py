@@ -28,8 +28,18 @@ def window_sum(image: np.ndarray, radius: int, cross: bool = False) -> tuple:
     return total, count
 
 
-def lms_step(y, gain, offset, step, radius=1, cross=False, adaptive=False, adaptive_scale=1.0 / 255.0, gate=0.0,
-             last=None):
+def local_variance(y, radius=1, cross=False):
+    """The variance of ``y`` (B, H, W) over each pixel's window plus its
+    centre (the adaptive LMS step's), clamped at 0."""
+    sy, n = window_sum(y, radius, cross)
+    syy, _ = window_sum(y * y, radius, cross)
+    if cross:
+        sy, syy, n = sy + y, syy + y * y, n + 1
+    mean = sy / n
+    return np.maximum(syy / n - mean * mean, 0.0)
+
+
+def lms_step(y, gain, offset, step, radius=1, cross=False, adaptive=False, adaptive_scale=1.0, gate=0.0, last=None):
     """One LMS step (kernels/lms.py). Returns (gain', offset', corrected), and
     last' too when ``last`` is given.
 
@@ -43,13 +53,8 @@ def lms_step(y, gain, offset, step, radius=1, cross=False, adaptive=False, adapt
     err = x - total / count
     eta = np.full_like(y, step)
     if adaptive:
-        sy, n = window_sum(y, radius, cross)
-        syy, _ = window_sum(y * y, radius, cross)
-        if cross:
-            sy, syy, n = sy + y, syy + y * y, n + 1
-        mean = sy / n
         inv_var = np.float32(1.0 / (adaptive_scale * adaptive_scale))
-        eta = step / (1.0 + np.maximum(syy / n - mean * mean, 0.0) * inv_var)
+        eta = step / (1.0 + local_variance(y, radius, cross) * inv_var)
     if last is None:
         return gain - eta * err * y, offset - eta * err, x
     open_ = np.abs(y - last) > np.asarray(gate, y.dtype) if gate > 0 else np.ones(y.shape, bool)

@@ -254,3 +254,47 @@ def test_steps_below_the_bound_correct_a_moving_scene(device, window, neighbourh
     assert np.isfinite(out).all()
     last = slice(500, 600)
     assert mean_psnr(out[last], scene[last]) > mean_psnr(frames[last], scene[last]) + 1.0
+
+
+def moving_bar_sequence(bar: bool):
+    """A panned texture (300 frames, the LMS converges on the FPN), then a
+    bright bar (contrast 0.3, 4 columns wide) that sweeps from column 4 to
+    column 36 at 1/4 pixel per frame and vanishes, then 20 frames without
+    it; fixed FPN (gain and offset spread 3 %). Returns (true scene, raw
+    frames), (n, 32, 64) float32, normalised units."""
+    n1, speed, width, x0, x1 = 300, 0.25, 4, 4, 36
+    n2 = n1 + int((x1 - x0) / speed)
+    n = n2 + 20
+    sim = simulate_sequence(n, 32, 64, gain_spread=0.03, offset_spread=0.03, drive_std=(0.0, 0.0), read_noise=0.0,
+                            bits=None, scene_range=(0.4, 0.6), seed=11)
+    scene = sim.scene.copy()
+    if bar:
+        t = np.arange(n)[:, None, None]
+        left = x0 + speed * (t - n1)
+        cols = np.arange(64)[None, None, :]
+        scene += 0.3 * ((t >= n1) & (t < n2) & (cols >= left) & (cols < left + width))
+    return scene, (sim.gain[0] * scene + sim.offset[0]).astype(np.float32)
+
+
+def test_adaptive_step_reduces_ghosting_behind_a_moving_edge(device):
+    """The ghost: what the bar leaves in the corrected output after it has
+    gone (last frame): the corrected frame's error against the true scene,
+    less that of the same run without the bar, its mean removed (a level
+    shift of the whole frame is no ghost)."""
+    scene, frames = moving_bar_sequence(True)
+    _, frames_plain = moving_bar_sequence(False)
+    ghost, error = {}, {}
+    for adaptive in (False, True):
+        out = [LMSEstimator(1, 32, 64, device, step=0.05, adaptive=adaptive).process(to_device_frames(f, device))
+               .numpy().reshape(f.shape)[-1] for f in (frames, frames_plain)]
+        residual = out[0] - scene[-1]
+        excess = residual - (out[1] - scene[-1])
+        ghost[adaptive] = np.sqrt(np.mean((excess - excess.mean()) ** 2))
+        error[adaptive] = np.sqrt(np.mean((residual - residual.mean()) ** 2))
+    raw = frames[-1] - scene[-1]
+    raw_error = np.sqrt(np.mean((raw - raw.mean()) ** 2))
+    # measured on CPU: ghost 0.0048 (fixed step) -> 0.0004 (adaptive); error
+    # against the scene 0.0057 -> 0.0035 (raw frame 0.033)
+    assert ghost[False] > 0.003  # the fixed step leaves a ghost
+    assert ghost[True] < 0.25 * ghost[False], ghost
+    assert error[True] < error[False] < 0.5 * raw_error, (error, raw_error)

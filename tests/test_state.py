@@ -9,6 +9,7 @@ from nuc_warp.estimator import to_device_frames
 METHODS = {
     "lms": (LMSEstimator, {"step": 0.05}),
     "lms_gated": (LMSEstimator, {"step": 0.05, "gate": 0.2}),
+    "lms_adaptive": (LMSEstimator, {"step": 0.05, "adaptive": True}),  # its reference deviation from frame 0
     "rls": (RLSEstimator, {}),
     "statistical": (StatisticalEstimator, {"block": 6}),
 }
@@ -30,6 +31,8 @@ def test_restored_estimator_continues_bit_for_bit(device, rng, method):
 
     np.testing.assert_array_equal(np.concatenate([out_first, out_rest]), out_whole)
     assert resumed.frames_seen == whole.frames_seen == 20
+    for name in whole.state_scalars:
+        assert getattr(resumed, name) == getattr(whole, name)
     for name in whole.state_arrays:
         np.testing.assert_array_equal(getattr(resumed, name).numpy(), getattr(whole, name).numpy())
     assert not np.array_equal(whole.gain.numpy(), np.ones(2 * 12 * 16, np.float32))  # the state moved
