@@ -55,10 +55,20 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
     c.add_argument("--window", type=int, help="LMS window (default 3) or RLS low-pass filter size (default 5), odd")
     lms = c.add_argument_group("LMS")
-    lms.add_argument("--lr", type=float, default=0.05, help="step eta for normalised frames (default 0.05)")
+    lms.add_argument("--lr", type=float, default=0.05,
+                     help="step eta for normalised frames: in (0, 0.75) for the 3x3 box, (0, 0.5) for other "
+                          "windows, the stable range (default 0.05)")
     lms.add_argument("--neighbourhood", choices=["box", "cross"], default="box",
                      help="window: k x k box, or cross (k=3: 4 neighbours)")
-    lms.add_argument("--adaptive", action="store_true", help="adaptive step eta/(1+local variance)")
+    lms.add_argument("--adaptive", action="store_true",
+                     help="adaptive step eta/(1 + s2/S^2), s2 the raw frame's local variance: less ghosting "
+                          "behind moving edges")
+    lms.add_argument("--adaptive-scale", type=float, metavar="S",
+                     help="--adaptive: the local standard deviation, in input counts, that halves the step "
+                          "(default: the first frame's median local deviation)")
+    lms.add_argument("--gate", type=float, default=0.0, metavar="T",
+                     help="gated LMS: update a pixel only when its value changed by more than T input counts "
+                          "since its last update, so a static scene is not burned in (default 0: off)")
     rls = c.add_argument_group("RLS")
     rls.add_argument("--forgetting", type=float, default=0.995, help="forgetting factor lambda (default 0.995)")
     rls.add_argument("--delta", type=float, default=1.0, help="P0 = delta*I (default 1)")
@@ -126,11 +136,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def method_parameters(args) -> dict:
-    """The chosen estimator's keyword parameters from the parsed options."""
+def method_parameters(args, full_scale: float = 1.0) -> dict:
+    """The chosen estimator's keyword parameters from the parsed options;
+    options in input counts are divided by ``full_scale`` (counts per
+    normalised unit)."""
     if args.method == "lms":
+        scale = None if args.adaptive_scale is None else args.adaptive_scale / full_scale
         return {"step": args.lr, "window": args.window or 3, "neighbourhood": args.neighbourhood,
-                "adaptive": args.adaptive}
+                "adaptive": args.adaptive, "adaptive_scale": scale, "gate": args.gate / full_scale}
     if args.method == "rls":
         return {"forgetting": args.forgetting, "delta": args.delta, "window": args.window or 5,
                 "filter": args.filter, "sigma": args.sigma}
@@ -146,6 +159,18 @@ def method_parameters(args) -> dict:
             "smoothing": args.smoothing, "causal": not args.noncausal}
 
 
+def _counts_scale(args, readers) -> float:
+    """Counts per normalised unit for the options given in input counts
+    (``--gate``, ``--adaptive-scale``): the inputs' full scale."""
+    if args.method != "lms" or (not args.gate and args.adaptive_scale is None):
+        return 1.0
+    scales = sorted({r.full_scale for r in readers})
+    if len(scales) > 1:
+        raise InputError(f"--gate and --adaptive-scale are in input counts, but the inputs have different full "
+                         f"scales ({', '.join(f'{s:g}' for s in scales)}): correct them in separate runs")
+    return scales[0]
+
+
 def _run_correct(args) -> int:
     from .correct import correct_sequences
     from .sample import sample_reader
@@ -156,7 +181,7 @@ def _run_correct(args) -> int:
         readers = [sample_reader()]
         print(f"no INPUT: correcting the bundled sample ({readers[0].name}, {readers[0].num_frames} frames)",
               file=sys.stderr)
-    params = method_parameters(args)
+    params = method_parameters(args, _counts_scale(args, readers))
     summary = correct_sequences(readers, args.output, method=args.method, device=args.device, method_params=params,
                                 chunk_frames=args.chunk, pixel_type=args.pixel_type, compression=args.compression,
                                 allow_lossy=args.allow_lossy, units=args.units, overwrite=args.overwrite,

@@ -1,5 +1,7 @@
 """Gated LMS (Hardie et al. 2009) keeps a static scene's contrast where plain LMS burns it in."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -79,3 +81,23 @@ def test_gate_keeps_a_simulated_scene_that_stops_moving(device):
     assert local_contrast(plain[-1]) < 0.5 * truth  # measured 0.26
     assert local_contrast(gated[-1]) >= 0.9 * truth  # measured 1.16 (residual FPN included)
     assert gated[-1].std() >= 0.9 * scene[-1].std()  # measured 0.99 (plain LMS 0.59)
+
+
+def test_cli_gate_is_in_input_counts(tmp_path, lepton):
+    """``correct --gate 20`` on 14-bit counts: the gate is 20/16383 in
+    normalised units (metadata), and a still frame is kept exactly."""
+    from nuc_warp.cli import main
+    from nuc_warp.exr import read_exr
+
+    counts = np.rint(lepton[:1, :60, :80] * FULL_SCALE_14).astype(np.uint16)
+    np.save(tmp_path / "still.npy", np.repeat(counts, 300, axis=0))
+    last = {}
+    for name, extra in (("plain", []), ("gated", ["--gate", "20"])):
+        out = tmp_path / name
+        assert main(["correct", str(tmp_path / "still.npy"), "--bits", "14", "-o", str(out), "--float", "--quiet",
+                     "--device", "cpu", *extra]) == 0
+        last[name], attrs = read_exr(str(out / "frame_000299.exr"))
+    assert json.loads(attrs["nucwarp:parameters"])["gate"] == pytest.approx(20.0 / FULL_SCALE_14)
+    raw = counts[0].astype(np.float64)
+    np.testing.assert_allclose(last["gated"][..., 0], raw, rtol=1e-6)
+    assert local_contrast(last["plain"][..., 0]) < 0.1 * local_contrast(raw)
