@@ -9,7 +9,7 @@ from nuc_warp.estimator import collect_history, strips_fit, to_device_frames
 from nuc_warp import InputError
 from nuc_warp.lms import GATED_KERNELS, default_kernel, step_bound
 from nuc_warp.metrics import mean_psnr, roughness_numpy
-from nuc_warp.reference import lms_step, lms_step_fast
+from nuc_warp.reference import lms_step, lms_step_fast, local_variance
 from nuc_warp.simulate import simulate_sequence
 
 RTOL = 1e-5  # float32 kernels vs float32 NumPy over several frames
@@ -298,3 +298,18 @@ def test_adaptive_step_reduces_ghosting_behind_a_moving_edge(device):
     assert ghost[False] > 0.003  # the fixed step leaves a ghost
     assert ghost[True] < 0.25 * ghost[False], ghost
     assert error[True] < error[False] < 0.5 * raw_error, (error, raw_error)
+
+
+def test_first_frame_seeds_the_gate_and_the_adaptive_reference_eagerly(device, rng):
+    """The first frame sets ``last_update`` and the default reference
+    deviation from the host, so the first chunk is never a CUDA graph; then
+    (an even chunk) it may be."""
+    frames = rng.uniform(0.2, 0.8, (4, 1, 8, 12)).astype(np.float32)
+    for params in ({"gate": 0.05}, {"adaptive": True}):
+        est = LMSEstimator(1, 8, 12, device, **params)
+        assert not est.graph_safe(4)
+        est.process(to_device_frames(frames[:1], device))
+        assert est.graph_safe(4) and not est.graph_safe(3)
+    assert est.adaptive_scale == pytest.approx(np.sqrt(np.median(local_variance(frames[0].astype(np.float64)))))
+    assert LMSEstimator(1, 8, 12, device, adaptive=True, adaptive_scale=0.1).graph_safe(4)
+    assert "last_update" not in LMSEstimator(1, 8, 12, device).state_dict()

@@ -26,6 +26,7 @@ def read_frames(folder):
 
 
 @pytest.mark.parametrize("method,cls,params", [("lms", LMSEstimator, {"step": 0.1}),
+                                               ("lms", LMSEstimator, {"step": 0.1, "gate": 0.01, "adaptive": True}),
                                                ("rls", RLSEstimator, {"forgetting": 0.99})])
 def test_pipeline_equals_the_simple_loop(tmp_path, device, method, cls, params):
     sims = sequences()
@@ -43,7 +44,8 @@ def test_pipeline_equals_the_simple_loop(tmp_path, device, method, cls, params):
             np.testing.assert_allclose(got, loop[:, k], rtol=1e-6, atol=1e-7)
 
 
-def test_graph_replayed_chunks_equal_per_frame_launches(tmp_path, device):
+@pytest.mark.parametrize("params", [{}, {"gate": 0.01, "adaptive": True}])  # LMS; gated: state set on frame 0
+def test_graph_replayed_chunks_equal_per_frame_launches(tmp_path, device, params):
     if not wp.get_device(device).is_cuda:
         pytest.skip("CUDA graphs")
     sims = sequences(1)
@@ -51,7 +53,8 @@ def test_graph_replayed_chunks_equal_per_frame_launches(tmp_path, device):
     for use_graphs in (True, False):
         folder = tmp_path / str(use_graphs)
         correct_sequences([ArrayReader(sims[0].frames, name="s", bits=14)], str(folder), device=device,
-                          chunk_frames=8, pixel_type="float", units="normalized", use_graphs=use_graphs)
+                          method_params=params, chunk_frames=8, pixel_type="float", units="normalized",
+                          use_graphs=use_graphs)
         outs.append(read_frames(folder))
     np.testing.assert_allclose(outs[0], outs[1], rtol=1e-6, atol=1e-7)
 
