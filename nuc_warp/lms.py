@@ -23,15 +23,17 @@ NEIGHBOURHOODS = ("box", "cross")
 # axis, constant along the other; the borders only lower it), and at most 2
 # for any window (the eigenvalues of a mean are >= -1), which the 3x3 cross
 # reaches (the checkerboard). Hence eta < 2/(2 * 4/3) = 0.75 for the 3x3 box
-# and eta < 2/(2 * 2) = 0.5 for every other window. The adaptive step and the
-# gate only lower eta, so the bound holds for them too.
+# and eta < 2/(2 * 2) = 0.5 for every other window (tight for the 3x3 cross,
+# conservative for larger windows). The adaptive step and the gate only lower
+# eta, so the bound holds for them too. The analysis is per frame; that
+# moving scenes stay stable below it is tested (tests/test_lms.py).
 MAX_Y = 1.0  # normalised frames: counts / full scale
 
 
 def step_bound(window: int, neighbourhood: str) -> float:
     """The largest stable LMS step (exclusive) for frames with 0 <= y <= 1."""
-    spectral_radius = 4.0 / 3.0 if (window == 3 and neighbourhood == "box") else 2.0
-    return 2.0 / ((1.0 + MAX_Y * MAX_Y) * spectral_radius)
+    lambda_max = 4.0 / 3.0 if (window == 3 and neighbourhood == "box") else 2.0  # of I - A
+    return 2.0 / ((1.0 + MAX_Y * MAX_Y) * lambda_max)
 
 
 MIN_ADAPTIVE_SCALE = 1e-4  # normalised units: the reference deviation of a flat first frame
