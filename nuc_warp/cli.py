@@ -82,7 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--allow-lossy", action="store_true", help="allow a lossy EXR compression (dwaa, b44, ...)")
     c.add_argument("--units", choices=["counts", "normalized"], default="counts",
                    help="output units (default: counts)")
-    c.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    c.add_argument("--overwrite", action="store_true",
+                   help="replace existing outputs (and remove the earlier run's frames this run does not rewrite)")
+    c.add_argument("--resume", action="store_true",
+                   help="continue the interrupted run in the output folder from its last checkpoint (same inputs "
+                        "and options; see run.json)")
+    c.add_argument("--checkpoint-seconds", type=float, default=5.0, metavar="S",
+                   help="run time between two checkpoints of the estimator state (default 5; 0: every chunk)")
     c.add_argument("--writer-threads", type=int, help="EXR encoder threads (default: the CPU count, >= 2)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_input_options(c)
@@ -160,7 +166,8 @@ def _run_correct(args) -> int:
     summary = correct_sequences(readers, args.output, method=args.method, device=args.device, method_params=params,
                                 chunk_frames=args.chunk, pixel_type=args.pixel_type, compression=args.compression,
                                 allow_lossy=args.allow_lossy, units=args.units, overwrite=args.overwrite,
-                                progress=not args.quiet, writer_threads=args.writer_threads)
+                                progress=not args.quiet, writer_threads=args.writer_threads, resume=args.resume,
+                                checkpoint_seconds=args.checkpoint_seconds)
     for line in summary.lines():
         print(line)
     return 0

@@ -18,6 +18,7 @@ import numpy as np
 import warp as wp
 
 from . import __version__
+from . import manifest as run_manifest
 from .errors import InputError
 from .exr import FrameWriter, check_compression, write_exr
 from .lms import LMSEstimator
@@ -56,6 +57,7 @@ class SequenceSummary:
     roughness_raw: float = 0.0
     roughness_corrected: float = 0.0
     invalid_pixels: int | None = None
+    note: str = ""  # e.g. how a resumed run started
 
 
 @dataclass
@@ -83,7 +85,8 @@ class CorrectionSummary:
         out = []
         for s in self.sequences:
             invalid = "" if s.invalid_pixels is None else f"; {s.invalid_pixels} pixel(s) without a valid gain"
-            out.append(f"{s.name}: {s.frames_written}/{s.frames_in} frames -> {s.output}; mean roughness "
+            note = f" ({s.note})" if s.note else ""
+            out.append(f"{s.name}: {s.frames_written}/{s.frames_in} frames -> {s.output}{note}; mean roughness "
                        f"raw {s.roughness_raw:.5f} corrected {s.roughness_corrected:.5f}{invalid}")
         out.append(f"{self.method} on {self.device}: {self.frames_in} frames in, {self.frames_written} written, "
                    f"{self.seconds:.2f} s, {self.frames_per_second:.1f} frames/s")
@@ -106,7 +109,8 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
                       method_params: dict | None = None, chunk_frames: int = 32, pixel_type: str = "half",
                       compression: str = "zip", allow_lossy: bool = False, units: str = "counts",
                       overwrite: bool = False, progress: bool = False, writer_threads: int | None = None,
-                      use_graphs: bool = True) -> CorrectionSummary:
+                      use_graphs: bool = True, resume: bool = False,
+                      checkpoint_seconds: float = 5.0) -> CorrectionSummary:
     """Correct sequences and write one EXR per frame plus a parameter map.
 
     Args:
@@ -120,16 +124,23 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
             batch, each capped at 128 MB), not by the sequence length.
         pixel_type, compression, allow_lossy: EXR encoding.
         units: ``counts`` (corrected * full scale) or ``normalized``.
-        overwrite: replace existing outputs.
+        overwrite: replace existing outputs; the frames of the earlier run
+            in a folder (named by its run.json) that this run does not
+            rewrite are removed, other files are never touched.
         progress: show a tqdm progress bar with frames/s.
         writer_threads: EXR encoder threads (default: the CPU count, >= 2).
         use_graphs: on CUDA, replay each full chunk from a CUDA graph where
             the method allows it (LMS with an even chunk, RLS).
+        resume: continue the interrupted run in ``outdir`` from its last
+            checkpoint (inputs and options must match its run.json); a
+            sequence whose run.json says complete is left as it is.
+        checkpoint_seconds: run time between two checkpoints (0: every chunk).
 
     Writes, per sequence: ``frame_NNNNNN.exr`` (one channel Y) and
     ``parameters.exr`` (channels gain, offset: the detector a and b in force
     after the last frame, b in output units; the statistical method adds
-    ``invalid``, 1 where the last block gave no valid gain).
+    ``invalid``, 1 where the last block gave no valid gain), and ``run.json``
+    (see nuc_warp/manifest.py), ``complete`` once all of them are on disk.
     """
     if not readers:
         raise InputError("no input sequence")
@@ -140,6 +151,9 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         raise InputError(f"chunk size must be >= 1 frame, got {chunk_frames}")
     if writer_threads is not None and writer_threads < 1:
         raise InputError(f"writer threads must be >= 1, got {writer_threads}")
+    if resume and overwrite:
+        raise InputError("--resume continues the earlier run, --overwrite replaces it: give one of them")
+    clock = run_manifest.CheckpointClock(checkpoint_seconds)
     device = wp.get_device(device or default_device())
     method_params = dict(method_params or {})
     folders = output_folders(readers, outdir)
@@ -156,10 +170,13 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
                  "nucwarp:parameters": method_params, "nucwarp:version": __version__,
                  "nucwarp:units": units, "nucwarp:full_scale": r.full_scale}
         w = FrameWriter(folder, r.num_frames, pixel_type=pixel_type, compression=compression, attributes=attrs,
-                        overwrite=overwrite)
+                        overwrite=overwrite or resume)  # resume: rewrites its own frames from the checkpoint on
         w.check(protected)
-        if not overwrite and os.path.exists(os.path.join(folder, "parameters.exr")):
+        if not (overwrite or resume) and os.path.exists(os.path.join(folder, "parameters.exr")):
             raise InputError(f"{os.path.join(folder, 'parameters.exr')} exists already: pass --overwrite to replace it")
+        if not (overwrite or resume) and os.path.exists(os.path.join(folder, run_manifest.MANIFEST)):
+            raise InputError(f"{os.path.join(folder, run_manifest.MANIFEST)} exists already (an earlier run): pass "
+                             "--resume to continue it or --overwrite to replace it")
         writers.append(w)
     for r in readers:
         r.validate()
@@ -170,15 +187,25 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     # estimators are built (and their parameters checked) before any write
     estimators = {shape: make_estimator(method, len(members), shape[1], shape[2], device, **method_params)
                   for shape, members in groups.items()}
+    records = _start_records(readers, folders, writers, outdir, groups, estimators, method, units, chunk_frames,
+                             str(device), clock, resume, overwrite)
 
     summary = CorrectionSummary(method, str(device))
     bar = progress_bar(sum(r.num_frames for r in readers), progress)
     pool = ThreadPoolExecutor(writer_threads or max(2, os.cpu_count() or 1), thread_name_prefix="nuc-warp-writer")
     start = time.perf_counter()
     try:
-        for shape, members in groups.items():
-            _correct_group([readers[k] for k in members], [writers[k] for k in members], estimators[shape],
-                           chunk_frames, units, summary, bar, pool, use_graphs)
+        for (shape, members), record in zip(groups.items(), records):
+            if isinstance(record, list):  # complete already (resume)
+                summary.sequences.extend(record)
+                continue
+            try:
+                _correct_group([readers[k] for k in members], [writers[k] for k in members], estimators[shape],
+                               chunk_frames, units, summary, bar, pool, use_graphs, record)
+            except BaseException as exc:
+                pool.shutdown(wait=True, cancel_futures=True)  # every write that will land has landed
+                record.failed(exc)
+                raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
         if bar is not None:
@@ -190,28 +217,95 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     return summary
 
 
-def _correct_group(readers, writers, estimator, chunk_frames, units, summary, bar, pool, use_graphs):
+def _start_records(readers, folders, writers, outdir, groups, estimators, method, units, chunk_frames, device,
+                   clock, resume, overwrite) -> list:
+    """Per batch group, its ``GroupRecord`` with the manifests written
+    (``incomplete``) and the checkpoint to resume from; on resume, a group
+    whose sequences are all complete gets their summaries instead. Checks
+    every folder before changing any."""
+    plans = []
+    for g, (shape, members) in enumerate(groups.items()):
+        names = [readers[k].name for k in members]
+        plan = []
+        for k in members:
+            new = run_manifest.new_manifest(
+                reader=readers[k], folder=folders[k], group=g, members=names, method=method,
+                parameters=estimators[shape].parameters, units=units, pixel_type=writers[k].pixel_type,
+                compression=writers[k].compression, chunk_frames=chunk_frames, device=device,
+                digits=writers[k].digits)
+            old = run_manifest.read_manifest(folders[k])
+            if resume:
+                if old is None:
+                    raise InputError(f"{folders[k]} has no {run_manifest.MANIFEST}: nothing to resume "
+                                     "(run without --resume)")
+                run_manifest.check_resumable(old, new, folders[k])
+                new.update(run_id=old["run_id"], started=old["started"])
+            plan.append((k, new, old))
+        plans.append(plan)
+
+    records = []
+    for g, plan in enumerate(plans):
+        ckpt = os.path.join(outdir, run_manifest.checkpoint_name(g))
+        ks = [k for k, _, _ in plan]
+        if resume and all(old["status"] == "complete" for _, _, old in plan):
+            records.append([SequenceSummary(readers[k].name, folders[k], readers[k].num_frames,
+                                            old["frames_written"], old["roughness"]["raw"],
+                                            old["roughness"]["corrected"], old.get("invalid_pixels"),
+                                            note="complete already: nothing to do") for k, _, old in plan])
+            continue
+        restored = None
+        if resume:
+            restored = run_manifest.load_checkpoint(ckpt, plan[0][1]["run_id"], plan[0][1]["batch"]["members"])
+        for k, new, old in plan:
+            os.makedirs(folders[k], exist_ok=True)
+            if overwrite and old is not None:
+                keep = {os.path.basename(t) for t in writers[k].targets()}
+                run_manifest.remove_earlier_outputs(folders[k], old, keep)
+            new["frames_written"] = restored["stop"] if restored else 0
+            if restored:
+                new["checkpoint"] = {"file": os.path.relpath(ckpt, folders[k]), "frame": restored["stop"]}
+            run_manifest.write_manifest(folders[k], new)
+        if not resume and os.path.exists(ckpt):
+            os.remove(ckpt)  # an earlier run's: never resume from it
+        records.append(run_manifest.GroupRecord([folders[k] for k in ks], [new for _, new, _ in plan], ckpt, clock,
+                                                restored))
+    return records
+
+
+def _correct_group(readers, writers, estimator, chunk_frames, units, summary, bar, pool, use_graphs, record):
     num_frames = readers[0].num_frames
     batch = len(readers)
     infos = [SequenceSummary(r.name, w.folder, r.num_frames) for r, w in zip(readers, writers)]
     rough_raw = np.zeros(batch)
     rough_corr = np.zeros(batch)
     scales = [np.float32(r.full_scale if units == "counts" else 1.0) for r in readers]
+    first = record.start
+    if record.restored is not None:
+        estimator.load_state_dict(record.restored["state"])
+        rough_raw[:] = record.restored["rough_raw"]
+        rough_corr[:] = record.restored["rough_corr"]
+        for info in infos:
+            info.note = f"resumed at frame {first}"
+        if bar is not None:
+            bar.update(first * batch)
 
-    def write(w, index, frame):
+    def write(b, w, index, frame):
         w.write(index, frame)
+        record.wrote(b, index)
         if bar is not None:
             bar.update(1)
 
     def on_chunk(start, corrected, raw, corr):
         rough_raw[:] += raw.sum(axis=0)
         rough_corr[:] += corr.sum(axis=0)
-        return [pool.submit(write, w, start + t, corrected[t, b])
+        record.chunk_sums(start + corrected.shape[0], rough_raw, rough_corr)
+        return [pool.submit(write, b, w, start + t, corrected[t, b])
                 for t in range(corrected.shape[0]) for b, w in enumerate(writers)]
 
-    run_chunks(readers, estimator, chunk_frames, on_chunk, depth=3, use_graphs=use_graphs, scales=scales)
+    run_chunks(readers, estimator, chunk_frames, on_chunk, depth=3, use_graphs=use_graphs, scales=scales,
+               start=first, checkpoint=record)
     for info, w in zip(infos, writers):
-        info.frames_written = w.written
+        info.frames_written = first + w.written
     estimator.finish()
     gain, offset = estimator.parameter_maps()
     invalid = estimator.invalid_mask()
@@ -229,6 +323,7 @@ def _correct_group(readers, writers, estimator, chunk_frames, units, summary, ba
         infos[b].roughness_corrected = rough_corr[b] / num_frames
     for f in maps:
         f.result()
+    record.complete(infos)
     summary.sequences.extend(infos)
 
 

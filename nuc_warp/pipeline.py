@@ -47,12 +47,15 @@ class Job:
     stop: int = 0
 
 
-def plan_jobs(num_frames: int, chunk_frames: int, lookahead: int) -> list:
-    """Chunks in processing order; with ``lookahead`` (non-causal statistical
-    method) each block is read twice: accumulated, then corrected."""
+def plan_jobs(num_frames: int, chunk_frames: int, lookahead: int, start: int = 0) -> list:
+    """Chunks in processing order from frame ``start`` on (a block boundary
+    with ``lookahead``); with ``lookahead`` (non-causal statistical method)
+    each block is read twice: accumulated, then corrected."""
+    if lookahead and start % lookahead:
+        raise ValueError(f"start frame {start} is not a multiple of the lookahead {lookahead}")
     jobs = []
-    span = lookahead or num_frames
-    for first in range(0, num_frames, span):
+    span = lookahead or max(1, num_frames - start)
+    for first in range(start, num_frames, span):
         last = min(first + span, num_frames)
         if lookahead:
             jobs += [Job("accumulate", s, min(s + chunk_frames, last)) for s in range(first, last, chunk_frames)]
@@ -74,7 +77,7 @@ def chunk_length(chunk_frames: int, image_values: int) -> int:
 
 
 def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: int = 2,
-               use_graphs: bool = True, scales=None) -> None:
+               use_graphs: bool = True, scales=None, start: int = 0, checkpoint=None) -> None:
     """Stream every reader's frames through ``estimator``.
 
     Args:
@@ -91,6 +94,15 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
         depth: chunks in flight between stages.
         use_graphs: replay each full chunk from a CUDA graph when the
             estimator allows it (``Estimator.graph_safe``).
+        start: first frame to correct (a resumed run; the estimator holds
+            the state after frame ``start - 1``); chunks stay aligned to
+            multiples of the chunk length from 0.
+        checkpoint: None, or an object with ``due(stop) -> bool``, asked
+            after each corrected chunk [.., stop) (only at block ends with a
+            lookahead), and ``save(stop, state)``, called in this thread with
+            the estimator's ``state_dict`` as it was right after that chunk,
+            once every frame before ``stop`` has been written (its futures
+            are done; later chunks' writes are not waited for).
     """
     num_frames, height, width = readers[0].shape
     batch = len(readers)
@@ -98,7 +110,7 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
     dev = estimator.device
     cuda = dev.is_cuda
     chunk_frames = chunk_length(chunk_frames, n_pix)
-    jobs = plan_jobs(num_frames, chunk_frames, estimator.lookahead)
+    jobs = plan_jobs(num_frames, chunk_frames, estimator.lookahead, start)
     size = chunk_frames * n_pix
     scales = np.ones(batch, np.float32) if scales is None else np.asarray(scales, dtype=np.float32)
     scale_dev = wp.array(scales, dtype=wp.float32, device=dev)
@@ -163,7 +175,8 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
     compute = wp.get_stream(dev) if cuda else None
     h2d = wp.Stream(dev) if cuda else None
     d2h = wp.Stream(dev) if cuda else None
-    in_flight = []  # (job, input buffer, host slot) whose results are on their way to the host
+    in_flight = []  # (job, input buffer, host slot, state) whose results are on their way to the host
+    saves = []  # (stop, state, futures of the writes of every frame before stop)
 
     def step(frames, corrected, sums):
         if estimator.lookahead:
@@ -189,7 +202,24 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
                       stream=compute)
         return ds.frames[:count], ds.out[:count]
 
-    def deliver(job, buf, hs):
+    def snapshot(job):
+        """The estimator state after ``job`` when a checkpoint is due there. On
+        CUDA the copies queue on the compute stream behind the chunk and wait
+        for it: a stall only at checkpoints."""
+        if checkpoint is None or job.stop >= num_frames:
+            return None
+        if estimator.lookahead and job.stop % estimator.lookahead:
+            return None  # the non-causal method resumes at block boundaries only
+        return estimator.state_dict() if checkpoint.due(job.stop) else None
+
+    def save_written():
+        while saves and all(f.done() for f in saves[0][2]):
+            stop, state, futures = saves.pop(0)
+            for f in futures:
+                f.result()  # a failed write is raised, and no checkpoint claims its frame
+            checkpoint.save(stop, state)
+
+    def deliver(job, buf, hs, state=None):
         """Wait for a chunk's results on the host and hand them to on_chunk."""
         if cuda:
             wp.synchronize_event(hs.ready)
@@ -202,6 +232,9 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
         if rescale and not cuda:
             host *= scales[None, :, None, None]
         hs.pending = list(on_chunk(job.start, host, rough_raw, rough_corr))
+        if state is not None:  # chunks are delivered in order: these are the writes of frames < job.stop
+            saves.append((job.stop, state, [f for slot in out_ring for f in slot.pending]))
+        save_written()
 
     def drain():
         while in_flight:
@@ -264,14 +297,16 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
                 d2h.record_event(ds.downloaded)
                 d2h.record_event(hs.ready)
                 # while the device works on this chunk, the previous one goes to the writers
+                state = snapshot(job)
                 if in_flight:
                     deliver(*in_flight.pop(0))
-                in_flight.append((job, buf, hs))
+                in_flight.append((job, buf, hs, state))
             else:
-                deliver(job, buf, hs)
+                deliver(job, buf, hs, snapshot(job))
         drain()
         for hs in out_ring:
             _wait(hs.pending)
+        save_written()
     except BaseException:
         for hs in out_ring:
             for f in hs.pending:

@@ -55,4 +55,4 @@ def test_simulate_then_correct(tmp_path):
         result = run_cli("correct", "sim.npy", "--bits", "14", "-o", method, "--quiet", "--device", "cpu",
                          "--method", method, *extra, cwd=tmp_path)
         assert result.returncode == 0, result.stderr
-        assert len(os.listdir(tmp_path / method)) == 21 and f"{method} on cpu" in result.stdout
+        assert len(os.listdir(tmp_path / method)) == 22 and f"{method} on cpu" in result.stdout  # + run.json

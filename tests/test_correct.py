@@ -47,7 +47,7 @@ def test_batch_run_writes_every_frame_with_metadata(tmp_path, device):
     assert summary.frames_in == summary.frames_written == 24
     for name in "ab":
         files = sorted(os.listdir(out / name))
-        assert files == [f"frame_{k:06d}.exr" for k in range(12)] + ["parameters.exr"]
+        assert files == [f"frame_{k:06d}.exr" for k in range(12)] + ["parameters.exr", "run.json"]
     # the batched run equals a single-sequence run of the same estimator
     est = LMSEstimator(1, 16, 20, device, step=0.1)
     x = est.process(to_device_frames(sim_a.frames / np.float32(2**14 - 1), device)).numpy().reshape(12, 16, 20)

@@ -73,8 +73,9 @@ class FailingReader(ArrayReader):
 def no_partial_files(folder):
     names = os.listdir(folder) if os.path.exists(folder) else []
     assert not [n for n in names if "partial" in n]
-    for n in names:  # every file present is a complete EXR
-        read_exr(os.path.join(folder, n))
+    for n in names:  # every EXR present is complete (run.json and the checkpoint: tests/test_resume.py)
+        if n.endswith(".exr"):
+            read_exr(os.path.join(folder, n))
     return names
 
 

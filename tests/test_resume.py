@@ -1,0 +1,255 @@
+"""run.json, checkpoints and --resume: an interrupted run (SIGKILL, disk full)
+resumes to the uninterrupted run's output; --overwrite removes only the
+earlier run's own frames."""
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from nuc_warp import InputError, __version__
+from nuc_warp.cli import main
+from nuc_warp.correct import correct_sequences
+from nuc_warp.io import open_sequence
+from nuc_warp.manifest import checkpoint_name
+from nuc_warp.simulate import simulate_sequence
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+METHODS = {
+    "lms": ("lms", {"step": 0.1}, ["--lr", "0.1"]),
+    "rls": ("rls", {}, []),
+    "statistical": ("statistical", {"block": 16}, ["--block", "16"]),
+    "noncausal": ("statistical", {"block": 16, "causal": False}, ["--block", "16", "--noncausal"]),
+}
+
+
+def write_sequence(path, frames, seed=0, shape=(12, 16)):
+    sim = simulate_sequence(frames, *shape, seed=seed)
+    np.save(path, sim.frames)
+    return str(path)
+
+
+def frames_of(folder):
+    return sorted(n for n in os.listdir(folder) if n.startswith("frame_") and n.endswith(".exr"))
+
+
+def pixels(path):
+    from nuc_warp.exr import read_exr
+
+    return read_exr(str(path))[0]
+
+
+def assert_same_outputs(folder, reference, device="cpu"):
+    """Every frame and parameters.exr of ``folder`` equal ``reference``'s (bit
+    for bit on the CPU; within float tolerance on CUDA)."""
+    names = frames_of(reference)
+    assert frames_of(folder) == names
+    for name in names + ["parameters.exr"]:
+        got, want = pixels(os.path.join(folder, name)), pixels(os.path.join(reference, name))
+        if device == "cpu":
+            np.testing.assert_array_equal(got, want, err_msg=name)
+        else:
+            np.testing.assert_allclose(got, want, rtol=2e-3, atol=1e-3, err_msg=name)
+
+
+def manifest(folder):
+    with open(os.path.join(folder, "run.json")) as f:
+        return json.load(f)
+
+
+def fail_writes_at(monkeypatch, frame, error=None):
+    """Make the frame writer fail at ``frame`` (as a full disk does)."""
+    import nuc_warp.exr as exr
+
+    real = exr.write_exr
+
+    def failing(path, image, **kw):
+        if path.endswith(f"frame_{frame:06d}.exr"):
+            raise error or OSError(errno.ENOSPC, "No space left on device", path)
+        return real(path, image, **kw)
+
+    monkeypatch.setattr(exr, "write_exr", failing)
+
+
+# a CLI run whose frame writes take 10 ms each, so that it can be killed part-way
+SLOW_CLI = """
+import sys, time
+import nuc_warp.exr as exr
+real = exr.write_exr
+def slow(*a, **k):
+    time.sleep(0.01)
+    return real(*a, **k)
+exr.write_exr = slow
+from nuc_warp.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("case", ["lms", "rls", "statistical", "noncausal", "lms-batch"])
+def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
+    method, params, options = METHODS[case.split("-")[0]]
+    inputs = [write_sequence(tmp_path / "a.npy", 160, seed=1)]
+    if case.endswith("batch"):
+        inputs.append(write_sequence(tmp_path / "b.npy", 160, seed=2))
+    common = ["--method", method, *options, "--bits", "14", "--device", "cpu", "--chunk", "4", "--quiet"]
+    out = tmp_path / "out"
+    folders = [str(out)] if len(inputs) == 1 else [str(out / "a"), str(out / "b")]
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_CLI, "correct", *inputs, "-o", str(out),
+                             "--checkpoint-seconds", "0", "--writer-threads", "2", *common],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                ckpt = manifest(folders[-1])["checkpoint"]
+            except (OSError, ValueError):
+                ckpt = None
+            if ckpt and ckpt["frame"] >= 48:
+                break
+            time.sleep(0.01)
+        assert proc.poll() is None, f"the run ended before it was killed: {proc.stderr.read().decode()}"
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    for folder in folders:
+        m = manifest(folder)
+        assert m["status"] == "incomplete" and m["checkpoint"]["frame"] >= 48
+        assert m["frames_written"] >= m["checkpoint"]["frame"]
+        assert len(frames_of(folder)) < 160
+    assert os.path.exists(out / checkpoint_name(0))
+
+    assert main(["correct", *inputs, "-o", str(out), "--resume", *common]) == 0
+    reference = tmp_path / "ref"
+    readers = [open_sequence(p, bits=14) for p in inputs]
+    correct_sequences(readers, str(reference), method=method, device="cpu", method_params=params, chunk_frames=4)
+    refs = [str(reference)] if len(inputs) == 1 else [str(reference / "a"), str(reference / "b")]
+    for folder, ref in zip(folders, refs):
+        assert_same_outputs(folder, ref)
+        m = manifest(folder)
+        assert m["status"] == "complete" and m["frames_written"] == 160 and m["checkpoint"] is None
+    assert not os.path.exists(out / checkpoint_name(0))
+
+
+@pytest.mark.parametrize("case", ["lms", "rls", "statistical", "noncausal"])
+def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, device, case):
+    method, params, _ = METHODS[case]
+    path = write_sequence(tmp_path / "s.npy", 72, shape=(8, 16))
+    kw = dict(method=method, device=device, method_params=params, chunk_frames=4)
+    fail_writes_at(monkeypatch, 37)
+    out = tmp_path / "out"
+    with pytest.raises(OSError) as info:
+        correct_sequences([open_sequence(path, bits=14)], str(out), writer_threads=3, checkpoint_seconds=0, **kw)
+    assert info.value.errno == errno.ENOSPC
+    m = manifest(out)
+    names = frames_of(out)
+    assert m["status"] == "incomplete" and "No space left" in m["error"]
+    assert "frame_000037.exr" not in names
+    # the manifest and the checkpoint claim only the frames present contiguously from 0
+    assert m["frames_written"] == 37 and names[:37] == [f"frame_{k:06d}.exr" for k in range(37)]
+    checkpoint = m["checkpoint"]["frame"]
+    assert 0 < checkpoint <= 37 and (case != "noncausal" or checkpoint % 16 == 0)
+
+    monkeypatch.undo()  # space freed
+    summary = correct_sequences([open_sequence(path, bits=14)], str(out), resume=True, **kw)
+    assert summary.frames_written == 72 and f"resumed at frame {checkpoint}" in summary.lines()[0]
+    correct_sequences([open_sequence(path, bits=14)], str(tmp_path / "ref"), **kw)
+    assert_same_outputs(out, tmp_path / "ref", device)
+    assert manifest(out)["status"] == "complete"
+
+
+def test_resume_without_a_checkpoint_starts_from_frame_0(tmp_path, monkeypatch):
+    path = write_sequence(tmp_path / "s.npy", 24)
+    fail_writes_at(monkeypatch, 9, KeyboardInterrupt())
+    out = tmp_path / "out"
+    with pytest.raises(KeyboardInterrupt):
+        correct_sequences([open_sequence(path, bits=14)], str(out), device="cpu", chunk_frames=4,
+                          checkpoint_seconds=1e9)
+    m = manifest(out)
+    assert m["status"] == "incomplete" and m["checkpoint"] is None and m["frames_written"] <= 9
+    monkeypatch.undo()
+    summary = correct_sequences([open_sequence(path, bits=14)], str(out), device="cpu", chunk_frames=4, resume=True)
+    assert summary.frames_written == 24 and "resumed" not in summary.lines()[0]
+    correct_sequences([open_sequence(path, bits=14)], str(tmp_path / "ref"), device="cpu", chunk_frames=4)
+    assert_same_outputs(out, tmp_path / "ref")
+
+
+def test_manifest_records_the_run(tmp_path):
+    path = write_sequence(tmp_path / "s.npy", 10)
+    out = tmp_path / "out"
+    correct_sequences([open_sequence(path, bits=14)], str(out), method="rls", device="cpu",
+                      method_params={"forgetting": 0.99}, chunk_frames=4, pixel_type="float")
+    m = manifest(out)
+    st = os.stat(path)
+    assert m["status"] == "complete" and m["nuc_warp"]["version"] == __version__
+    assert m["input"]["files"] == [{"path": os.path.abspath(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns}]
+    assert m["input"]["shape"] == [10, 12, 16] and m["input"]["dtype"] == "uint16"
+    assert m["method"] == "rls" and m["parameters"] == {"forgetting": 0.99, "delta": 1.0, "window": 5,
+                                                         "filter": "box", "sigma": None}
+    assert m["device"] == "cpu" and m["units"] == "counts" and m["full_scale"] == 2.0**14 - 1
+    assert m["output"]["pixel_type"] == "float" and m["output"]["compression"] == "zip"
+    assert m["frames_in"] == m["frames_written"] == 10 and m["checkpoint"] is None
+    assert m["roughness"]["corrected"] > 0
+    assert sorted(os.listdir(out)) == [f"frame_{k:06d}.exr" for k in range(10)] + ["parameters.exr", "run.json"]
+
+
+def test_resume_checks_inputs_and_options(tmp_path):
+    path = write_sequence(tmp_path / "s.npy", 12)
+    out = str(tmp_path / "out")
+    kw = dict(device="cpu", chunk_frames=4, method_params={"step": 0.1})
+
+    def resume(**changes):
+        return correct_sequences([open_sequence(path, bits=14)], out, resume=True, **{**kw, **changes})
+
+    with pytest.raises(InputError, match="has no run.json: nothing to resume"):
+        resume()
+    correct_sequences([open_sequence(path, bits=14)], out, **kw)
+    with pytest.raises(InputError, match=r"parameters step \(run.json 0.1, now 0.2\) differ"):
+        resume(method_params={"step": 0.2})
+    with pytest.raises(InputError, match="method differs"):
+        resume(method="rls", method_params={})
+    with pytest.raises(InputError, match="chunk_frames differs"):
+        resume(chunk_frames=8)
+    with pytest.raises(InputError, match="give one of them"):
+        resume(overwrite=True)
+    summary = resume()  # complete already: nothing is rewritten
+    assert "complete already" in summary.lines()[0] and summary.frames_written == 12
+    before = os.stat(os.path.join(out, "frame_000000.exr")).st_mtime_ns
+    st = os.stat(path)
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    with pytest.raises(InputError, match="input files changed .*s.npy was modified"):
+        resume()
+    assert os.stat(os.path.join(out, "frame_000000.exr")).st_mtime_ns == before
+    # the CLI: one line, exit 2
+    assert main(["correct", path, "-o", out, "--resume", "--bits", "14", "--device", "cpu", "--quiet"]) == 2
+
+
+def test_overwrite_removes_only_the_earlier_runs_frames(tmp_path):
+    out = tmp_path / "out"
+    correct_sequences([open_sequence(write_sequence(tmp_path / "long.npy", 20), bits=14)], str(out), device="cpu")
+    (out / "notes.txt").write_text("mine")
+    (out / "frame_000030.exr").write_bytes(b"not written by nuc-warp")
+    with pytest.raises(InputError, match="exist already"):
+        correct_sequences([open_sequence(write_sequence(tmp_path / "short.npy", 12, seed=3), bits=14)], str(out),
+                          device="cpu")
+    correct_sequences([open_sequence(str(tmp_path / "short.npy"), bits=14)], str(out), device="cpu", overwrite=True)
+    assert frames_of(out) == [f"frame_{k:06d}.exr" for k in range(12)] + ["frame_000030.exr"]
+    assert (out / "notes.txt").read_text() == "mine"
+    m = manifest(out)
+    assert m["frames_in"] == 12 and m["input"]["path"].endswith("short.npy")
+
+
+def test_a_manifest_without_outputs_needs_resume_or_overwrite(tmp_path):
+    path = write_sequence(tmp_path / "s.npy", 8)
+    out = tmp_path / "out"
+    correct_sequences([open_sequence(path, bits=14)], str(out), device="cpu")
+    for name in frames_of(out) + ["parameters.exr"]:
+        os.remove(out / name)
+    with pytest.raises(InputError, match="run.json exists already .*--resume"):
+        correct_sequences([open_sequence(path, bits=14)], str(out), device="cpu")
