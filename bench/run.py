@@ -311,13 +311,16 @@ CASES = {c.name: c for c in (LMSCase, LMSQuadsCase, LMSOnePixelCase, RLSCase, RL
                              BlockStatsPixelsCase, CorrelationCase, FitCase)}
 
 
-def end_to_end(device: str, sequences: int, frames: int, height: int, width: int, writer_threads=None) -> dict:
+def end_to_end(device: str, sequences: int, frames: int, height: int, width: int, writer_threads=None,
+               checkpoint_seconds: float = 5.0) -> dict:
     """``correct_sequences`` on a batch of raw uint16 .npy files with EXR output
     (half, zip) against writing the same EXR frames alone with the same pool.
 
     Reports both whole-run rates and steady-state rates (between the first and
     the last frame written: the start-up, i.e. CUDA context, module load, pinned
-    buffers and the first chunk's read and compute, is left out)."""
+    buffers and the first chunk's read and compute, is left out).
+    ``checkpoint_seconds``: as in ``correct_sequences`` (0: a checkpoint after
+    every chunk, 1e9: none), to measure what checkpoints cost."""
     import shutil
     import tempfile
     import threading
@@ -359,7 +362,8 @@ def end_to_end(device: str, sequences: int, frames: int, height: int, width: int
         threads = writer_threads or max(2, os.cpu_count() or 1)
         readers = [open_sequence(p, bits=14) for p in paths]
         t0 = time.perf_counter()
-        correct_sequences(readers, os.path.join(work, "out"), device=device, writer_threads=threads)
+        correct_sequences(readers, os.path.join(work, "out"), device=device, writer_threads=threads,
+                          checkpoint_seconds=checkpoint_seconds)
         t_full = time.perf_counter() - t0
         steady_correct = steady_fps()
         # the same EXR frames written alone (held in memory), same encoder settings and pool
@@ -380,6 +384,7 @@ def end_to_end(device: str, sequences: int, frames: int, height: int, width: int
         shutil.rmtree(work, ignore_errors=True)
     total = sequences * frames
     return {"case": "end_to_end", "shape": [sequences, frames, height, width], "writer_threads": threads,
+            "checkpoint_seconds": checkpoint_seconds,
             "exr_alone_fps": total / t_alone, "correct_fps": total / t_full,
             "fraction_of_exr_rate": t_alone / t_full, "steady_exr_alone_fps": steady_alone,
             "steady_correct_fps": steady_correct, "steady_fraction": steady_correct / steady_alone}
@@ -478,6 +483,8 @@ def main(argv=None):
     p.add_argument("--e2e", nargs=4, type=int, metavar=("SEQS", "FRAMES", "H", "W"),
                    help="also run nuc-warp correct end to end on SEQS raw sequences (EXR output) against "
                         "writing the EXR frames alone (--quick: 2 x 32 x 512 x 640)")
+    p.add_argument("--e2e-checkpoint-seconds", type=float, default=5.0, metavar="S",
+                   help="--e2e: seconds between checkpoints (default 5; 0: every chunk; 1e9: none)")
     args = p.parse_args(argv)
     wp.init()
     device = args.device or ("cuda:0" if wp.get_cuda_device_count() else "cpu")
@@ -486,12 +493,13 @@ def main(argv=None):
     report = run(device, args.case, sizes, args.quick, args.rows_per_thread)
     e2e = args.e2e or ((2, 32, 512, 640) if args.quick else None)
     if e2e:
-        row = end_to_end(device, *e2e)
+        row = end_to_end(device, *e2e, checkpoint_seconds=args.e2e_checkpoint_seconds)
         report["results"].append(row)
         print(f"end_to_end {tuple(e2e)}: correct {row['correct_fps']:.1f} frames/s, EXR writing alone "
               f"{row['exr_alone_fps']:.1f} frames/s ({row['fraction_of_exr_rate']:.0%}); steady state "
               f"{row['steady_correct_fps']:.1f} vs {row['steady_exr_alone_fps']:.1f} frames/s "
-              f"({row['steady_fraction']:.0%}); {row['writer_threads']} writer threads", flush=True)
+              f"({row['steady_fraction']:.0%}); {row['writer_threads']} writer threads; checkpoints every "
+              f"{row['checkpoint_seconds']:g} s", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)

@@ -9,6 +9,7 @@ targets.
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -256,6 +257,12 @@ def _start_records(readers, folders, writers, outdir, groups, estimators, method
         restored = None
         if resume:
             restored = run_manifest.load_checkpoint(ckpt, plan[0][1]["run_id"], plan[0][1]["batch"]["members"])
+            missing = next((writers[k].path(i) for k in ks for i in range(restored["stop"] if restored else 0)
+                            if not os.path.exists(writers[k].path(i))), None)
+            if missing:
+                logging.warning("%s is missing (removed after the run?): resuming from frame 0, not from the "
+                                "checkpoint at frame %d", missing, restored["stop"])
+                restored = None
         for k, new, old in plan:
             os.makedirs(folders[k], exist_ok=True)
             if overwrite and old is not None:

@@ -259,21 +259,31 @@ def load_checkpoint(path: str, run_id: str, members: list) -> dict | None:
 
 
 class CheckpointClock:
-    """Decides when a checkpoint is due: every ``seconds`` of run time
-    (0: after every chunk)."""
+    """Decides when a checkpoint is due: every ``seconds`` of run time (0:
+    after every chunk). With ``seconds`` > 0 the interval also stretches to
+    ``OVERHEAD_FACTOR`` times the last save's duration, so that saving a large
+    state (a big batch, RLS's P) costs at most ~5 % of the run."""
+
+    OVERHEAD_FACTOR = 20.0
 
     def __init__(self, seconds: float = 5.0):
         if not seconds >= 0:
             raise InputError(f"checkpoint interval must be >= 0 seconds, got {seconds}")
         self.seconds = float(seconds)
         self.last = time.monotonic()
+        self.save_seconds = 0.0
 
     def due(self) -> bool:
         now = time.monotonic()
-        if now - self.last >= self.seconds:
+        interval = max(self.seconds, self.OVERHEAD_FACTOR * self.save_seconds) if self.seconds else 0.0
+        if now - self.last >= interval:
             self.last = now
             return True
         return False
+
+    def saved(self, seconds: float) -> None:
+        """A save (checkpoint and manifests) took ``seconds``."""
+        self.save_seconds = seconds
 
 
 class GroupRecord:
@@ -328,6 +338,7 @@ class GroupRecord:
             self._sums[stop] = (np.array(rough_raw), np.array(rough_corr))
 
     def save(self, stop: int, state: dict) -> None:
+        t0 = time.monotonic()
         rough_raw, rough_corr = self._sums.pop(stop)
         save_checkpoint(self.checkpoint_path, run_id=self.run_id, stop=stop, state=state, rough_raw=rough_raw,
                         rough_corr=rough_corr, members=self.members)
@@ -336,6 +347,7 @@ class GroupRecord:
             manifest["frames_written"] = self.prefix(b)
             manifest["updated"] = _now()
             write_manifest(folder, manifest)
+        self.clock.saved(time.monotonic() - t0)
 
     def failed(self, exc: BaseException) -> None:
         """Record how far the run got; the manifests stay ``incomplete``. A

@@ -253,3 +253,53 @@ def test_a_manifest_without_outputs_needs_resume_or_overwrite(tmp_path):
         os.remove(out / name)
     with pytest.raises(InputError, match="run.json exists already .*--resume"):
         correct_sequences([open_sequence(path, bits=14)], str(out), device="cpu")
+
+
+def test_plan_jobs_from_a_start_frame():
+    from nuc_warp.pipeline import Job, plan_jobs
+
+    assert plan_jobs(10, 4, 0, start=4) == [Job("correct", 4, 8), Job("correct", 8, 10)]
+    assert plan_jobs(12, 4, 5, start=5) == [Job("accumulate", 5, 9), Job("accumulate", 9, 10), Job("correct", 5, 9),
+                                            Job("correct", 9, 10), Job("accumulate", 10, 12), Job("finish"),
+                                            Job("correct", 10, 12)]
+    assert plan_jobs(8, 4, 0, start=8) == []
+    with pytest.raises(ValueError, match="lookahead"):
+        plan_jobs(12, 4, 5, start=4)
+
+
+def test_checkpoint_interval_stretches_with_the_save_time(monkeypatch):
+    from nuc_warp import manifest as m
+
+    now = [100.0]
+    monkeypatch.setattr(m.time, "monotonic", lambda: now[0])
+    clock = m.CheckpointClock(5.0)
+    now[0] += 4.9
+    assert not clock.due()
+    now[0] += 0.2
+    assert clock.due() and not clock.due()
+    clock.saved(0.5)  # a slow save: the next one waits 20 x 0.5 s
+    now[0] += 9.0
+    assert not clock.due()
+    now[0] += 1.0
+    assert clock.due()
+    every_chunk = m.CheckpointClock(0)
+    every_chunk.saved(1.0)
+    assert every_chunk.due() and every_chunk.due()
+    with pytest.raises(InputError, match=">= 0 seconds"):
+        m.CheckpointClock(-1)
+
+
+def test_resume_restarts_when_a_frame_before_the_checkpoint_is_gone(tmp_path, monkeypatch, caplog):
+    path = write_sequence(tmp_path / "s.npy", 24)
+    kw = dict(device="cpu", chunk_frames=4)
+    fail_writes_at(monkeypatch, 17)
+    out = tmp_path / "out"
+    with pytest.raises(OSError):
+        correct_sequences([open_sequence(path, bits=14)], str(out), checkpoint_seconds=0, writer_threads=1, **kw)
+    monkeypatch.undo()
+    assert manifest(out)["checkpoint"]["frame"] >= 8
+    os.remove(out / "frame_000003.exr")
+    summary = correct_sequences([open_sequence(path, bits=14)], str(out), resume=True, **kw)
+    assert "frame_000003.exr is missing" in caplog.text and "resumed" not in summary.lines()[0]
+    correct_sequences([open_sequence(path, bits=14)], str(tmp_path / "ref"), **kw)
+    assert_same_outputs(out, tmp_path / "ref")
