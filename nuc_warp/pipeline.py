@@ -203,14 +203,19 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
         return ds.frames[:count], ds.out[:count]
 
     def snapshot(job):
-        """The estimator state after ``job`` when a checkpoint is due there. On
-        CUDA the copies queue on the compute stream behind the chunk and wait
-        for it: a stall only at checkpoints."""
+        """The estimator state after ``job`` when a checkpoint is due there.
+        Called before the next chunk is queued; on CUDA it waits for the
+        compute stream (the state's only writer) to finish ``job``, then
+        copies: a stall only at checkpoints."""
         if checkpoint is None or job.stop >= num_frames:
             return None
         if estimator.lookahead and job.stop % estimator.lookahead:
             return None  # the non-causal method resumes at block boundaries only
-        return estimator.state_dict() if checkpoint.due(job.stop) else None
+        if not checkpoint.due(job.stop):
+            return None
+        if cuda:
+            wp.synchronize_stream(compute)
+        return estimator.state_dict()
 
     def save_written():
         while saves and all(f.done() for f in saves[0][2]):
