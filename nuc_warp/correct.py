@@ -188,8 +188,18 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     # estimators are built (and their parameters checked) before any write
     estimators = {shape: make_estimator(method, len(members), shape[1], shape[2], device, **method_params)
                   for shape, members in groups.items()}
+    batch_root = outdir if len(readers) > 1 else None
+    if batch_root:
+        old_root = run_manifest.read_manifest(outdir)
+        if old_root is not None and not (overwrite or resume):
+            raise InputError(f"{os.path.join(outdir, run_manifest.MANIFEST)} exists already (an earlier run): pass "
+                             "--resume to continue it or --overwrite to replace it")
     records = _start_records(readers, folders, writers, outdir, groups, estimators, method, units, chunk_frames,
                              str(device), clock, resume, overwrite)
+    if batch_root:
+        if overwrite and old_root is not None:  # an earlier single run in the root folder
+            run_manifest.remove_earlier_outputs(outdir, old_root, keep=set())
+        run_manifest.write_batch_manifest(outdir, readers, folders, "incomplete")
 
     summary = CorrectionSummary(method, str(device))
     bar = progress_bar(sum(r.num_frames for r in readers), progress)
@@ -215,6 +225,8 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     for s in summary.sequences:
         if s.frames_written != s.frames_in:
             raise RuntimeError(f"{s.name}: {s.frames_in} frames in but {s.frames_written} written")
+    if batch_root:
+        run_manifest.write_batch_manifest(outdir, readers, folders, "complete")
     return summary
 
 
@@ -266,7 +278,7 @@ def _start_records(readers, folders, writers, outdir, groups, estimators, method
         for k, new, old in plan:
             os.makedirs(folders[k], exist_ok=True)
             if overwrite and old is not None:
-                keep = {os.path.basename(t) for t in writers[k].targets()}
+                keep = {os.path.basename(t) for t in writers[k].targets()} | {"parameters.exr"}
                 run_manifest.remove_earlier_outputs(folders[k], old, keep)
             new["frames_written"] = restored["stop"] if restored else 0
             if restored:

@@ -123,6 +123,7 @@ def new_manifest(*, reader, folder: str, group: int, members: list, method: str,
     now = _now()
     return {
         "nuc_warp": {"version": __version__, "format": FORMAT},
+        "kind": "sequence",
         "run_id": uuid.uuid4().hex,
         "status": "incomplete",
         "started": now,
@@ -154,6 +155,9 @@ def check_resumable(old: dict, new: dict, folder: str) -> None:
     manifest ``old`` and this run's ``new`` that forbids resuming."""
     if old.get("nuc_warp", {}).get("format") != FORMAT:
         raise InputError(f"cannot resume {folder}: its run.json is of another nuc-warp manifest format")
+    if old.get("kind") != "sequence":
+        raise InputError(f"cannot resume {folder}: its run.json is of a batch run, not of one sequence; resume "
+                         "with the batch's inputs")
     for keys in _RESUME_KEYS:
         a, b = old, _plain(new)
         for k in keys:
@@ -203,10 +207,12 @@ def earlier_frames(manifest: dict) -> list:
 
 
 def remove_earlier_outputs(folder: str, manifest: dict, keep: set) -> int:
-    """``--overwrite``: remove the earlier run's frames (named by its
-    manifest) that are not in ``keep``, and its checkpoint; nothing else.
-    Returns how many files were removed."""
-    names = earlier_frames(manifest)
+    """``--overwrite``: remove the earlier run's frames, parameters.exr and
+    checkpoint (named by its manifest of one sequence) that are not in
+    ``keep``; nothing else. Returns how many files were removed."""
+    if manifest.get("kind") != "sequence":
+        return 0
+    names = earlier_frames(manifest) + ["parameters.exr"]
     group = manifest.get("batch", {}).get("group")
     if group is not None:
         names.append(checkpoint_name(int(group)))
@@ -218,6 +224,16 @@ def remove_earlier_outputs(folder: str, manifest: dict, keep: set) -> int:
         os.remove(path)
         removed += 1
     return removed
+
+
+def write_batch_manifest(outdir: str, readers: list, folders: list, status: str) -> None:
+    """The batch's root ``run.json``: its sequences, their folders and the
+    batch's status (each sequence's own run.json holds the details)."""
+    write_manifest(outdir, {
+        "nuc_warp": {"version": __version__, "format": FORMAT}, "kind": "batch", "status": status,
+        "updated": _now(),
+        "sequences": [{"name": r.name, "folder": os.path.relpath(f, outdir), "input": r.path}
+                      for r, f in zip(readers, folders)]})
 
 
 def save_checkpoint(path: str, *, run_id: str, stop: int, state: dict, rough_raw, rough_corr,

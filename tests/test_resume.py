@@ -303,3 +303,45 @@ def test_resume_restarts_when_a_frame_before_the_checkpoint_is_gone(tmp_path, mo
     assert "frame_000003.exr is missing" in caplog.text and "resumed" not in summary.lines()[0]
     correct_sequences([open_sequence(path, bits=14)], str(tmp_path / "ref"), **kw)
     assert_same_outputs(out, tmp_path / "ref")
+
+
+def test_image_sequence_inputs_are_recorded_file_by_file(tmp_path):
+    import OpenImageIO as oiio
+
+    frames = simulate_sequence(6, 12, 16, seed=4).frames
+    src = tmp_path / "src"
+    src.mkdir()
+    for k, frame in enumerate(frames):
+        out = oiio.ImageOutput.create(str(src / f"f_{k:03d}.png"))
+        assert out.open(str(src / f"f_{k:03d}.png"), oiio.ImageSpec(16, 12, 1, oiio.UINT16))
+        assert out.write_image(frame[:, :, None])
+        out.close()
+    pattern, out = str(src / "f_*.png"), str(tmp_path / "out")
+    correct_sequences([open_sequence(pattern, bits=14)], out, device="cpu")
+    m = manifest(out)
+    assert m["input"]["num_files"] == 6 and [f["path"] for f in m["input"]["files"]] == [
+        str(src / f"f_{k:03d}.png") for k in range(6)]
+    assert m["input"]["files"][2]["size"] == os.path.getsize(src / "f_002.png")
+    st = os.stat(src / "f_002.png")
+    os.utime(src / "f_002.png", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    with pytest.raises(InputError, match="f_002.png was modified"):
+        correct_sequences([open_sequence(pattern, bits=14)], out, device="cpu", resume=True)
+
+
+def test_batch_root_manifest_and_overwrite_of_an_earlier_single_run(tmp_path, capsys):
+    out = tmp_path / "out"
+    a, b = write_sequence(tmp_path / "a.npy", 6, seed=1), write_sequence(tmp_path / "b.npy", 6, seed=2)
+    correct_sequences([open_sequence(a, bits=14)], str(out), device="cpu")  # a single run in out/
+    (out / "mine.txt").write_text("mine")
+    with pytest.raises(InputError, match="exists already .*--overwrite"):
+        correct_sequences([open_sequence(a, bits=14), open_sequence(b, bits=14)], str(out), device="cpu")
+    correct_sequences([open_sequence(a, bits=14), open_sequence(b, bits=14)], str(out), device="cpu",
+                      overwrite=True)
+    assert sorted(os.listdir(out)) == ["a", "b", "mine.txt", "run.json"]  # the single run's frames are gone
+    root = manifest(out)
+    assert root["kind"] == "batch" and root["status"] == "complete"
+    assert [(s["name"], s["folder"]) for s in root["sequences"]] == [("a", "a"), ("b", "b")]
+    assert manifest(out / "a")["batch"]["members"] == ["a", "b"]
+    # resuming a complete batch: nothing to do, exit 0
+    assert main(["correct", a, b, "-o", str(out), "--resume", "--bits", "14", "--device", "cpu", "--quiet"]) == 0
+    assert capsys.readouterr().out.count("complete already") == 2
