@@ -8,13 +8,17 @@ method and its parameters, the output encoding, and the status. It says
 ``incomplete`` with the error and how far the run got (``frames_written``
 counts the frames present contiguously from frame 0; later ones may exist).
 
-A checkpoint (``.nuc-warp-checkpoint-<group>.npz`` in the output folder,
-one per batch of same-shape sequences) holds the estimator's state, the frame
-index it belongs to and the roughness sums. It is saved only once every frame
+A checkpoint (``.nuc-warp-checkpoint-<group>.npz`` in the output folder, a
+batch's root folder; one per batch group of same-shape sequences) holds the
+estimator's state, the frame index it belongs to and the roughness sums. It is saved only once every frame
 before that index is on disk, so resuming from it and rewriting the frames
 from there on gives the uninterrupted run's output. Both files are written
 atomically (temporary file, fsync, rename): a kill leaves the old or the new
 version, never a torn one.
+
+An input without files (an in-memory ``ArrayReader``) is identified by its
+name, shape, dtype and full scale only: ``--resume`` cannot tell if its
+content changed.
 """
 
 from __future__ import annotations

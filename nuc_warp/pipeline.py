@@ -301,8 +301,8 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
                 wp.copy(hs.sums_corr, ds.sums_corr, count=3 * rows, stream=d2h)
                 d2h.record_event(ds.downloaded)
                 d2h.record_event(hs.ready)
-                # while the device works on this chunk, the previous one goes to the writers
                 state = snapshot(job)
+                # while the device works on this chunk, the previous one goes to the writers
                 if in_flight:
                     deliver(*in_flight.pop(0))
                 in_flight.append((job, buf, hs, state))
@@ -310,8 +310,7 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
                 deliver(job, buf, hs, snapshot(job))
         drain()
         for hs in out_ring:
-            _wait(hs.pending)
-        save_written()
+            _wait(hs.pending)  # checkpoints still pending are dropped: the run is done
     except BaseException:
         for hs in out_ring:
             for f in hs.pending:
