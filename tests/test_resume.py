@@ -78,6 +78,8 @@ def fail_writes_at(monkeypatch, frame, error=None):
 
 
 # a CLI run whose frame writes take 10 ms each, so that it can be killed part-way
+# (KILLED_FRAMES frames on 2 writer threads: ~1.2 s; killed once a checkpoint is at frame >= 48)
+KILLED_FRAMES = 240
 SLOW_CLI = """
 import sys, time
 import nuc_warp.exr as exr
@@ -94,9 +96,9 @@ sys.exit(main(sys.argv[1:]))
 @pytest.mark.parametrize("case", ["lms", "rls", "statistical", "noncausal", "lms-batch"])
 def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
     method, params, options = METHODS[case.split("-")[0]]
-    inputs = [write_sequence(tmp_path / "a.npy", 160, seed=1)]
+    inputs = [write_sequence(tmp_path / "a.npy", KILLED_FRAMES, seed=1)]
     if case.endswith("batch"):
-        inputs.append(write_sequence(tmp_path / "b.npy", 160, seed=2))
+        inputs.append(write_sequence(tmp_path / "b.npy", KILLED_FRAMES, seed=2))
     common = ["--method", method, *options, "--bits", "14", "--device", "cpu", "--chunk", "4", "--quiet"]
     out = tmp_path / "out"
     folders = [str(out)] if len(inputs) == 1 else [str(out / "a"), str(out / "b")]
@@ -122,7 +124,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
         m = manifest(folder)
         assert m["status"] == "incomplete" and m["checkpoint"]["frame"] >= 48
         assert m["frames_written"] >= m["checkpoint"]["frame"]
-        assert len(frames_of(folder)) < 160
+        assert len(frames_of(folder)) < KILLED_FRAMES
     assert os.path.exists(out / checkpoint_name(0))
 
     assert main(["correct", *inputs, "-o", str(out), "--resume", *common]) == 0
@@ -133,7 +135,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
     for folder, ref in zip(folders, refs):
         assert_same_outputs(folder, ref)
         m = manifest(folder)
-        assert m["status"] == "complete" and m["frames_written"] == 160 and m["checkpoint"] is None
+        assert m["status"] == "complete" and m["frames_written"] == KILLED_FRAMES and m["checkpoint"] is None
     assert not os.path.exists(out / checkpoint_name(0))
 
 
