@@ -256,6 +256,8 @@ def _start_records(readers, folders, writers, outdir, groups, estimators, method
             plan.append((k, new, old))
         plans.append(plan)
 
+    for folder in {outdir, *folders}:
+        run_manifest.remove_stale_temporaries(folder)
     records = []
     for g, plan in enumerate(plans):
         ckpt = os.path.join(outdir, run_manifest.checkpoint_name(g))

@@ -71,6 +71,18 @@ def write_atomic(path: str, write) -> None:
         os.close(fd)
 
 
+def remove_stale_temporaries(folder: str) -> None:
+    """Remove the temporary files of ``write_atomic`` (run.json, checkpoints)
+    that a killed run left in ``folder``."""
+    if not os.path.isdir(folder):
+        return
+    for name in os.listdir(folder):
+        if name.endswith(".tmp") and (name.startswith(f".{MANIFEST}.") or name.startswith(".nuc-warp-checkpoint-")):
+            path = os.path.join(folder, name)
+            if os.path.isfile(path) and not os.path.islink(path):
+                os.remove(path)
+
+
 def write_manifest(folder: str, manifest: dict) -> None:
     text = json.dumps(manifest, indent=1, sort_keys=False, default=_json_default) + "\n"
     write_atomic(os.path.join(folder, MANIFEST), lambda f: f.write(text.encode()))

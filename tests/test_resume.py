@@ -347,3 +347,13 @@ def test_batch_root_manifest_and_overwrite_of_an_earlier_single_run(tmp_path, ca
     # resuming a complete batch: nothing to do, exit 0
     assert main(["correct", a, b, "-o", str(out), "--resume", "--bits", "14", "--device", "cpu", "--quiet"]) == 0
     assert capsys.readouterr().out.count("complete already") == 2
+
+
+def test_temporaries_of_a_killed_write_are_removed_at_the_next_run(tmp_path):
+    path = write_sequence(tmp_path / "s.npy", 6)
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in (".run.json.4242.tmp", ".nuc-warp-checkpoint-0.npz.4242.tmp", "keep.tmp", ".other.4242.tmp"):
+        (out / name).write_bytes(b"x")
+    correct_sequences([open_sequence(path, bits=14)], str(out), device="cpu")
+    assert sorted(n for n in os.listdir(out) if n.endswith(".tmp")) == [".other.4242.tmp", "keep.tmp"]
