@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import time
 import uuid
@@ -393,6 +394,11 @@ class GroupRecord:
                 write_manifest(folder, manifest)
             except OSError:
                 pass
+        m = self.manifests[0]
+        where = f"checkpoint at frame {m['checkpoint']['frame']}" if m["checkpoint"] else "no checkpoint yet"
+        logging.warning("%s: run incomplete, %d of %d frames written (%s); the same command with --resume "
+                        "continues it", ", ".join(self.folders), min(self.prefix(b) for b in range(len(self.folders))),
+                        m["frames_in"], where)
 
     def complete(self, infos: list) -> None:
         """Every frame and parameters.exr are on disk: status ``complete`` (the

@@ -140,7 +140,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
 
 
 @pytest.mark.parametrize("case", ["lms", "rls", "statistical", "noncausal"])
-def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, device, case):
+def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, caplog, device, case):
     method, params, _ = METHODS[case]
     path = write_sequence(tmp_path / "s.npy", 72, shape=(8, 16))
     kw = dict(method=method, device=device, method_params=params, chunk_frames=4)
@@ -157,6 +157,8 @@ def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, device, ca
     assert m["frames_written"] == 37 and names[:37] == [f"frame_{k:06d}.exr" for k in range(37)]
     checkpoint = m["checkpoint"]["frame"]
     assert 0 < checkpoint <= 37 and (case != "noncausal" or checkpoint % 16 == 0)
+    assert f"run incomplete, 37 of 72 frames written (checkpoint at frame {checkpoint}); the same command with " \
+           "--resume continues it" in caplog.text
 
     monkeypatch.undo()  # space freed
     summary = correct_sequences([open_sequence(path, bits=14)], str(out), resume=True, **kw)
