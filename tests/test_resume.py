@@ -359,3 +359,23 @@ def test_temporaries_of_a_killed_write_are_removed_at_the_next_run(tmp_path):
         (out / name).write_bytes(b"x")
     correct_sequences([open_sequence(path, bits=14)], str(out), device="cpu")
     assert sorted(n for n in os.listdir(out) if n.endswith(".tmp")) == [".other.4242.tmp", "keep.tmp"]
+
+
+def test_a_resumed_run_can_fail_and_resume_again(tmp_path, monkeypatch):
+    path = write_sequence(tmp_path / "s.npy", 40)
+    kw = dict(method="rls", device="cpu", chunk_frames=4, checkpoint_seconds=0, writer_threads=2)
+    out = str(tmp_path / "out")
+    fail_writes_at(monkeypatch, 13)
+    with pytest.raises(OSError):
+        correct_sequences([open_sequence(path, bits=14)], out, **kw)
+    run_id, first = manifest(out)["run_id"], manifest(out)["checkpoint"]["frame"]
+    monkeypatch.undo()
+    fail_writes_at(monkeypatch, 29)
+    with pytest.raises(OSError):
+        correct_sequences([open_sequence(path, bits=14)], out, resume=True, **kw)
+    m = manifest(out)
+    assert m["run_id"] == run_id and first < m["checkpoint"]["frame"] <= 29 and m["frames_written"] == 29
+    monkeypatch.undo()
+    correct_sequences([open_sequence(path, bits=14)], out, resume=True, **kw)
+    correct_sequences([open_sequence(path, bits=14)], str(tmp_path / "ref"), **kw)
+    assert_same_outputs(out, tmp_path / "ref")
