@@ -404,8 +404,8 @@ class GroupRecord:
         """Every frame and parameters.exr are on disk: status ``complete`` (the
         checkpoint is no longer needed)."""
         for folder, manifest, info in zip(self.folders, self.manifests, infos):
-            manifest.update(status="complete", frames_written=info.frames_written, checkpoint=None,
-                            updated=_now(), roughness={"raw": info.roughness_raw, "corrected": info.roughness_corrected},
+            manifest.update(status="complete", frames_written=info.frames_written, checkpoint=None, updated=_now(),
+                            roughness={"raw": info.roughness_raw, "corrected": info.roughness_corrected},
                             invalid_pixels=info.invalid_pixels)
             manifest.pop("error", None)
             write_manifest(folder, manifest)
