@@ -23,6 +23,7 @@ from nuc_warp.simulate import simulate_sequence
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 METHODS = {
     "lms": ("lms", {"step": 0.1}, ["--lr", "0.1"]),
+    "gated": ("lms", {"step": 0.1, "gate": 20 / 16383, "adaptive": True}, ["--lr", "0.1", "--gate", "20", "--adaptive"]),
     "rls": ("rls", {}, []),
     "statistical": ("statistical", {"block": 16}, ["--block", "16"]),
     "noncausal": ("statistical", {"block": 16, "causal": False}, ["--block", "16", "--noncausal"]),
@@ -93,7 +94,7 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-@pytest.mark.parametrize("case", ["lms", "rls", "statistical", "noncausal", "lms-batch"])
+@pytest.mark.parametrize("case", ["lms", "gated", "rls", "statistical", "noncausal", "lms-batch"])
 def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
     method, params, options = METHODS[case.split("-")[0]]
     inputs = [write_sequence(tmp_path / "a.npy", KILLED_FRAMES, seed=1)]
