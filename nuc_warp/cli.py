@@ -1,7 +1,14 @@
-"""Command line: ``nuc-warp correct`` and ``nuc-warp simulate``.
+"""Command line: ``nuc-warp correct``, ``model`` and ``simulate``.
 
-User errors (missing file, bad shape, unknown format, bad option) print one
-line to stderr and exit with status 2.
+Every failure prints one line to stderr, ``nuc-warp: error: ...``:
+
+* exit 2: user and environment errors (missing or bad input, bad option,
+  outputs in the way, an output folder that cannot be written, a full disk,
+  a device that is not present, out of memory);
+* exit 1: an internal error (a bug): one line, and the traceback with
+  ``--debug``;
+* exit 130 on SIGINT (Ctrl-C), 143 on SIGTERM: queued writes are cancelled,
+  running ones finish, and every file on disk is complete.
 """
 
 from __future__ import annotations
@@ -9,6 +16,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 
 import numpy as np
@@ -20,6 +28,18 @@ from .errors import InputError
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
         raise InputError(message)
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread like KeyboardInterrupt for SIGINT."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def _add_common_options(p):
+    p.add_argument("--debug", action="store_true", help="show the traceback of an internal error")
 
 
 def _add_input_options(p):
@@ -86,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--writer-threads", type=int, help="EXR encoder threads (default: the CPU count, >= 2)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_input_options(c)
+    _add_common_options(c)
 
     m = sub.add_parser("model", help="fit and validate the generalized Gauss-Markov model (Table 1 report)",
                        description="Run the estimators on INPUT (default: the bundled sample), fit Phi, G and the "
@@ -108,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--overwrite", action="store_true", help="replace an existing report")
     m.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_input_options(m)
+    _add_common_options(m)
 
     s = sub.add_parser("simulate", help="write a simulated raw sequence with known truth (.npy + _truth.npz)")
     s.add_argument("output", metavar="OUT.npy")
@@ -123,17 +145,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scene", choices=["texture", "uniform"], default="texture")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--overwrite", action="store_true")
+    _add_common_options(s)
     return parser
 
 
 def method_parameters(args) -> dict:
     """The chosen estimator's keyword parameters from the parsed options."""
     if args.method == "lms":
-        return {"step": args.lr, "window": args.window or 3, "neighbourhood": args.neighbourhood,
-                "adaptive": args.adaptive}
+        return {"step": args.lr, "window": 3 if args.window is None else args.window,
+                "neighbourhood": args.neighbourhood, "adaptive": args.adaptive}
     if args.method == "rls":
-        return {"forgetting": args.forgetting, "delta": args.delta, "window": args.window or 5,
-                "filter": args.filter, "sigma": args.sigma}
+        return {"forgetting": args.forgetting, "delta": args.delta,
+                "window": 5 if args.window is None else args.window, "filter": args.filter, "sigma": args.sigma}
     noise_var = args.noise_var
     if args.noise_var_from:
         from .statistical import temporal_noise_variance
@@ -161,8 +184,10 @@ def _run_correct(args) -> int:
                                 chunk_frames=args.chunk, pixel_type=args.pixel_type, compression=args.compression,
                                 allow_lossy=args.allow_lossy, units=args.units, overwrite=args.overwrite,
                                 progress=not args.quiet, writer_threads=args.writer_threads)
+    from .io import display_path
+
     for line in summary.lines():
-        print(line)
+        print(display_path(line))
     return 0
 
 
@@ -240,17 +265,53 @@ def _init_warp_quietly() -> None:
 
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
+    args = None
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if _main_thread() else None
     try:
         args = build_parser().parse_args(argv)
         _init_warp_quietly()
         runners = {"correct": _run_correct, "model": _run_model, "simulate": _run_simulate}
         return runners[args.command](args)
     except InputError as exc:
-        print(f"nuc-warp: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(exc)
     except KeyboardInterrupt:
-        print("nuc-warp: interrupted (outputs written so far are complete files)", file=sys.stderr)
-        return 130
+        return _fail("interrupted (outputs written so far are complete files)", 130)
+    except Terminated:
+        return _fail("terminated (outputs written so far are complete files)", 143)
+    except OSError as exc:  # the environment: permissions, a full disk, a file that vanished
+        return _fail(_os_error_text(exc))
+    except MemoryError:
+        return _fail("out of memory: use a smaller --chunk or fewer inputs per run")
+    except Exception as exc:  # a bug: one line unless --debug asks for the traceback
+        if args is not None and getattr(args, "debug", False):
+            raise
+        return _fail(f"internal error: {type(exc).__name__}: {exc} (pass --debug for the traceback, and please "
+                     f"report it)", 1)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def _fail(message, status: int = 2) -> int:
+    """Print ``nuc-warp: error: message`` on one line (paths with non-UTF-8
+    bytes as \\xNN escapes) and return the exit status."""
+    from .io import display_path
+
+    text = " ".join(display_path(str(message)).split("\n"))
+    print(f"nuc-warp: error: {text}", file=sys.stderr)
+    return status
+
+
+def _os_error_text(exc: OSError) -> str:
+    if exc.strerror:
+        return f"{exc.filename}: {exc.strerror}" if exc.filename is not None else exc.strerror
+    return str(exc)
 
 
 if __name__ == "__main__":

@@ -4,12 +4,15 @@
 shape (T, H, W) run together as one batch (one kernel launch per frame for the
 whole batch). Everything that can be checked is checked before the first
 output is written: input files, their shapes, float data for NaN/Inf, output
-targets.
+targets (never an input file, by real path), the device, and that the output
+folder can be created and written (a probe file).
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import re
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -19,7 +22,8 @@ import warp as wp
 
 from . import __version__
 from .errors import InputError
-from .exr import FrameWriter, check_compression, write_exr
+from .exr import FrameWriter, check_compression, check_targets, remove_stale_partials, write_exr
+from .io import check_utf8_path
 from .lms import LMSEstimator
 from .pipeline import run_chunks
 from .rls import RLSEstimator
@@ -27,12 +31,82 @@ from .statistical import StatisticalEstimator
 
 ESTIMATORS = {"lms": LMSEstimator, "rls": RLSEstimator, "statistical": StatisticalEstimator}
 UNITS = ("counts", "normalized")
+_DEVICE_NAME = re.compile(r"cpu|cuda(?::(\d+))?")
+
+log = logging.getLogger(__name__)
 
 
 def default_device() -> str:
     """``cuda:0`` when a CUDA device is present, else ``cpu``."""
     wp.init()
     return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+
+
+def resolve_device(device=None) -> wp.Device:
+    """The Warp device for ``device`` (None: ``default_device``): ``cpu``,
+    ``cuda`` (the current CUDA device) or ``cuda:N``.
+
+    Raises:
+        InputError: an unknown name, or a CUDA device that is not present.
+    """
+    if isinstance(device, wp.Device):
+        return device
+    if device is None:
+        return wp.get_device(default_device())
+    name = str(device).strip().lower()
+    m = _DEVICE_NAME.fullmatch(name)
+    if m is None:
+        raise InputError(f"unknown device '{device}': expected cpu, cuda or cuda:N")
+    wp.init()
+    if name != "cpu":
+        count = wp.get_cuda_device_count()
+        if count == 0:
+            raise InputError(f"device {name}: no CUDA device is present (no GPU or no CUDA driver): "
+                             f"use --device cpu")
+        if m.group(1) is not None and int(m.group(1)) >= count:
+            raise InputError(f"device {name} is not present: this machine has {count} CUDA device(s), "
+                             f"cuda:0 to cuda:{count - 1}")
+    return wp.get_device(name)
+
+
+def probe_output_folder(folder: str) -> None:
+    """Check that ``folder`` can be created and written, before any output:
+    create it (and missing parents), write and remove a probe file, then
+    remove again the folders it created (a failed later check leaves nothing).
+
+    Raises:
+        InputError: a file is in the way, the folder is read-only, the disk
+            is full, or the name is not valid UTF-8.
+    """
+    check_utf8_path(folder, "output folder")
+    path = os.path.normpath(folder)
+    missing = []
+    existing = path
+    while not os.path.exists(existing):
+        missing.append(existing)
+        existing = os.path.dirname(existing) or "."
+    if not os.path.isdir(existing):
+        where = "is a file" if existing == path else f"is below {existing}, a file"
+        raise InputError(f"output folder {folder} {where}, not a folder: choose another output folder")
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, f".nuc-warp-probe.{os.getpid()}")
+        try:
+            with open(probe, "wb") as f:
+                f.write(bytes(4096))
+                f.flush()
+                os.fsync(f.fileno())
+        finally:
+            if os.path.exists(probe):
+                os.remove(probe)
+    except OSError as exc:
+        raise InputError(f"output folder {folder} is not writable: {exc.strerror or exc}") from None
+    finally:
+        for d in missing:  # deepest first
+            try:
+                os.rmdir(d)
+            except OSError:
+                pass
 
 
 def make_estimator(method: str, batch: int, height: int, width: int, device, **params):
@@ -140,14 +214,14 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         raise InputError(f"chunk size must be >= 1 frame, got {chunk_frames}")
     if writer_threads is not None and writer_threads < 1:
         raise InputError(f"writer threads must be >= 1, got {writer_threads}")
-    device = wp.get_device(device or default_device())
+    device = resolve_device(device)
     method_params = dict(method_params or {})
     folders = output_folders(readers, outdir)
-    outdir_abs = os.path.abspath(outdir)
     protected = [f for r in readers for f in r.files]
-    for r in readers:
-        input_dirs = {os.path.dirname(f) for f in r.files}
-        if any(os.path.abspath(fo) in input_dirs for fo in folders) or outdir_abs in input_dirs:
+    real_outputs = {os.path.realpath(fo) for fo in folders + [outdir]}
+    for r in readers:  # real paths: a symlink to the input folder is the input folder
+        input_dirs = {os.path.dirname(os.path.realpath(f)) for f in r.files}
+        if real_outputs & input_dirs:
             raise InputError(f"output folder {outdir} is the folder of input {r.path}: choose another one")
 
     writers = []
@@ -158,11 +232,10 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         w = FrameWriter(folder, r.num_frames, pixel_type=pixel_type, compression=compression, attributes=attrs,
                         overwrite=overwrite)
         w.check(protected)
+        check_targets([os.path.join(folder, "parameters.exr")], protected)
         if not overwrite and os.path.exists(os.path.join(folder, "parameters.exr")):
             raise InputError(f"{os.path.join(folder, 'parameters.exr')} exists already: pass --overwrite to replace it")
         writers.append(w)
-    for r in readers:
-        r.validate()
 
     groups = {}
     for k, r in enumerate(readers):
@@ -170,6 +243,14 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     # estimators are built (and their parameters checked) before any write
     estimators = {shape: make_estimator(method, len(members), shape[1], shape[2], device, **method_params)
                   for shape, members in groups.items()}
+    if method == "statistical":
+        _warn_short_sequences(readers, next(iter(estimators.values())))
+    for folder in folders:
+        probe_output_folder(folder)
+    for r in readers:
+        r.validate()
+    for folder in folders:  # temporary files of a killed earlier run
+        remove_stale_partials(folder)
 
     summary = CorrectionSummary(method, str(device))
     bar = progress_bar(sum(r.num_frames for r in readers), progress)
@@ -188,6 +269,18 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         if s.frames_written != s.frames_in:
             raise RuntimeError(f"{s.name}: {s.frames_in} frames in but {s.frames_written} written")
     return summary
+
+
+def _warn_short_sequences(readers, estimator) -> None:
+    """The causal statistical method corrects block k with block k-1's
+    estimate: a sequence of at most one block comes out uncorrected."""
+    for r in readers:
+        if estimator.causal and r.num_frames <= estimator.block:
+            log.warning("%s: %d frames, not more than one block (--block %d): the causal statistical method "
+                        "leaves them uncorrected; use a shorter --block or --noncausal", r.path, r.num_frames,
+                        estimator.block)
+        elif r.num_frames < 2:
+            log.warning("%s: 1 frame: the statistical method needs at least 2 to estimate anything", r.path)
 
 
 def _correct_group(readers, writers, estimator, chunk_frames, units, summary, bar, pool, use_graphs):

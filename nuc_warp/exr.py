@@ -8,8 +8,11 @@ OpenImageIO writes wrong pixels from a 2D array, so images go out as
 
 from __future__ import annotations
 
+import errno
 import json
+import logging
 import os
+import re
 import threading
 
 import numpy as np
@@ -19,6 +22,12 @@ from .errors import InputError
 LOSSLESS_COMPRESSIONS = ("zip", "zips", "piz", "rle", "none")
 LOSSY_COMPRESSIONS = ("dwaa", "dwab", "pxr24", "b44", "b44a")
 PIXEL_TYPES = ("half", "float")
+# write_exr's temporary files: ".<name>.<pid>.partial.exr" (and the older ".frame_*.partial.exr")
+_PARTIAL = re.compile(r"\.(?P<name>.+?)(?:\.(?P<pid>\d+))?\.partial\.exr")
+# below this many free bytes, a failed write is reported as a full disk
+_DISK_FULL_BYTES = 1 << 20
+
+log = logging.getLogger(__name__)
 
 
 def frame_name(index: int, digits: int = 6) -> str:
@@ -45,9 +54,17 @@ def _attribute_value(value):
         return int(value)
     if isinstance(value, (float, np.floating)):
         return float(value)
-    if isinstance(value, str):
-        return value
+    if isinstance(value, str):  # a path with non-UTF-8 bytes (surrogate escapes) is stored with \\xNN escapes
+        return os.fsencode(value).decode("utf-8", "backslashreplace") if _has_surrogates(value) else value
     return json.dumps(value)
+
+
+def _has_surrogates(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+        return False
+    except UnicodeEncodeError:
+        return True
 
 
 def write_exr(path: str, image: np.ndarray, *, pixel_type: str = "half", compression: str = "zip",
@@ -85,19 +102,70 @@ def write_exr(path: str, image: np.ndarray, *, pixel_type: str = "half", compres
     try:
         out = oiio.ImageOutput.create(tmp)
         if out is None:
-            raise OSError(f"{path}: cannot create EXR writer ({oiio.geterror()})")
+            raise OSError(errno.EIO, f"cannot create EXR writer ({oiio.geterror()})", path)
         if not out.open(tmp, spec):
-            raise OSError(f"{path}: cannot open for writing ({out.geterror()})")
+            raise _write_error(path, folder, out.geterror())
         ok = out.write_image(image)
         err = out.geterror() if not ok else ""
         if not out.close() and ok:
             ok, err = False, out.geterror()
         if not ok:
-            raise OSError(f"{path}: write failed ({err})")
+            raise _write_error(path, folder, err)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def _write_error(path: str, folder: str, reason: str) -> OSError:
+    """OpenImageIO reports no errno: a nearly full file system is named as the
+    cause, since a full disk is by far the likeliest one."""
+    reason = "; ".join(line.strip() for line in (reason or "unknown reason").splitlines() if line.strip())
+    try:
+        st = os.statvfs(folder or ".")
+        free = st.f_bavail * st.f_frsize
+    except OSError:
+        free = None
+    if free is not None and free < _DISK_FULL_BYTES:
+        return OSError(errno.ENOSPC, f"no space left on device ({free} bytes free)", path)
+    return OSError(errno.EIO, f"write failed ({reason})", path)
+
+
+def remove_stale_partials(folder: str) -> list:
+    """Remove the temporary files that an earlier, killed run left in
+    ``folder`` (``write_exr`` removes its own unless killed by SIGKILL). A
+    file whose name carries the pid of a live process is kept: that run may
+    still rename it into place. Returns the paths removed."""
+    removed = []
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return removed
+    for name in names:
+        m = _PARTIAL.fullmatch(name)
+        if m is None or (m.group("pid") and _process_alive(int(m.group("pid")))):
+            continue
+        path = os.path.join(folder, name)
+        try:
+            os.remove(path)
+            removed.append(path)
+        except FileNotFoundError:
+            pass
+    if removed:
+        log.info("removed %d stale temporary file(s) in %s", len(removed), folder)
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
 
 
 def read_exr(path: str) -> tuple:
@@ -115,6 +183,35 @@ def read_exr(path: str) -> tuple:
     finally:
         inp.close()
     return np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels), attributes
+
+
+def check_targets(targets: list, protected: list) -> None:
+    """Raise InputError when writing any of ``targets`` would replace one of
+    the ``protected`` (input) files: same real path (through symlinked folders
+    or files), or the same file under another name (a hard link)."""
+    real = {os.path.realpath(p): p for p in protected}
+    inodes = {}
+    for p in protected:
+        try:
+            st = os.stat(p)
+            inodes[(st.st_dev, st.st_ino)] = p
+        except OSError:
+            pass
+    folders = {}  # real path of each target folder, resolved once
+    for target in targets:
+        folder, name = os.path.split(target)
+        if folder not in folders:
+            folders[folder] = os.path.realpath(folder or ".")
+        hit = real.get(os.path.join(folders[folder], name))
+        if hit is None and os.path.lexists(target):  # an existing target may be a link itself
+            hit = real.get(os.path.realpath(target))
+            try:
+                st = os.stat(target)
+                hit = hit or inodes.get((st.st_dev, st.st_ino))
+            except OSError:
+                pass
+        if hit is not None:
+            raise InputError(f"output {target} would overwrite input file {hit}: choose another output folder")
 
 
 class FrameWriter:
@@ -150,13 +247,12 @@ class FrameWriter:
         return [self.path(k) for k in range(self.num_frames)]
 
     def check(self, protected: list = ()) -> None:
-        """Refuse before writing: a target that is an input file, or that exists
-        without ``overwrite``."""
-        protected = {os.path.abspath(p) for p in protected}
+        """Refuse before writing: a target that is an input file (compared by
+        real path, and by inode for hard links), or that exists without
+        ``overwrite``."""
+        check_targets(self.targets(), protected)
         existing = []
         for target in self.targets():
-            if os.path.abspath(target) in protected:
-                raise InputError(f"output {target} would overwrite an input file")
             if not self.overwrite and os.path.exists(target):
                 existing.append(target)
         if existing:
@@ -167,8 +263,11 @@ class FrameWriter:
     def write(self, index: int, frame: np.ndarray) -> str:
         os.makedirs(self.folder, exist_ok=True)
         path = self.path(index)
-        write_exr(path, frame, pixel_type=self.pixel_type, compression=self.compression,
-                  attributes={**self.attributes, "nucwarp:frame": int(index)})
+        try:
+            write_exr(path, frame, pixel_type=self.pixel_type, compression=self.compression,
+                      attributes={**self.attributes, "nucwarp:frame": int(index)})
+        except OSError as exc:  # name the frame: the one-line error of the CLI shows it
+            raise OSError(exc.errno, f"cannot write frame {index}: {exc.strerror or exc}", path) from exc
         with self._lock:  # writes come from a thread pool
             self.written += 1
         return path

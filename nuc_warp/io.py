@@ -16,6 +16,11 @@ Formats:
   printf pattern (``frames/f%04d.exr``) or a directory, through OpenImageIO,
   with integer counts kept as integers (uint16 read as uint16).
 
+Globs and directories are taken in natural order (``f2`` before ``f10``);
+hidden files and nuc-warp outputs other than frames (``parameters.exr``, or an
+EXR whose ``nucwarp:`` metadata has no frame index) are left out. A printf
+pattern may start at any index; a gap in its indices is an error.
+
 Float input holding NaN or Inf is an error (nothing is masked): ``validate``
 scans float sequences before any output is written.
 """
@@ -34,6 +39,27 @@ IMAGE_EXTENSIONS = (".exr", ".tif", ".tiff", ".png", ".pgm", ".ppm", ".dpx", ".h
 RAW_EXTENSIONS = (".raw", ".bin", ".dat", ".gray")
 RAW_DTYPES = ("u1", "u2", "u4", "f4")
 _PRINTF = re.compile(r"%(0?\d*)d")
+# nuc-warp outputs in a folder that are not frames (never read as input frames)
+NON_FRAME_OUTPUTS = ("parameters.exr",)
+
+
+def display_path(path) -> str:
+    """A path as printable text: bytes that are not UTF-8 as \\xNN escapes."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")
+
+
+def check_utf8_path(path: str, what: str = "file") -> None:
+    """OpenImageIO takes UTF-8 paths only: refuse any other name, naming it."""
+    try:
+        os.fsencode(path).decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(f"{what} name {display_path(path)} is not valid UTF-8 (OpenImageIO takes UTF-8 "
+                         f"paths only): rename it") from None
+
+
+def natural_key(path: str) -> list:
+    """Sort key of natural order: digit runs compare as numbers (f2 < f10)."""
+    return [(0, int(t), t) if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", path)]
 
 
 def default_full_scale(dtype: np.dtype, bits: int | None = None) -> float:
@@ -175,6 +201,8 @@ class RawReader(FrameReader):
         if shape is None or len(shape) != 2:
             raise InputError(f"{path}: raw input needs the frame shape (--shape H W)")
         height, width = (int(v) for v in shape)
+        if height < 1 or width < 1:
+            raise InputError(f"{path}: frame shape must be at least 1x1 (--shape H W), got {height}x{width}")
         sample = np.dtype(_raw_dtype(dtype))
         if header_bytes < 0 or frame_header_bytes < 0:
             raise InputError("header sizes must be >= 0 bytes")
@@ -207,9 +235,10 @@ class TiffReader(FrameReader):
         import OpenImageIO as oiio
 
         self.path, self.name, self.files = path, _stem(path), [os.path.abspath(path)]
+        check_utf8_path(path)
         self._input = oiio.ImageInput.open(path)
         if self._input is None:
-            raise InputError(f"{path}: cannot open ({oiio.geterror()})")
+            raise InputError(f"{path}: cannot open ({_oiio_reason(oiio.geterror())})")
         spec = self._input.spec()
         pages = 0
         while self._input.seek_subimage(pages, 0):
@@ -217,6 +246,7 @@ class TiffReader(FrameReader):
             if (s.height, s.width) != (spec.height, spec.width):
                 raise InputError(f"{path}: page {pages} is {s.height}x{s.width}, page 0 is {spec.height}x{spec.width}")
             pages += 1
+        self._input.geterror()  # clear the failed seek past the last page: not an error of a later read
         self.dtype = _spec_dtype(spec)
         self._format = _read_format(spec)
         self.full_scale = float(full_scale) if full_scale else default_full_scale(self.dtype, bits)
@@ -226,8 +256,10 @@ class TiffReader(FrameReader):
         out = np.empty((stop - start, self.height, self.width), dtype=self.dtype)
         for k in range(start, stop):
             if not self._input.seek_subimage(k, 0):
-                raise InputError(f"{self.path}: cannot seek to page {k}")
-            out[k - start] = _first_channel(self._input.read_image(self._format), self.path, k)
+                raise InputError(f"{self.path}: cannot read frame {k} (page {k}): "
+                                 f"{_oiio_reason(self._input.geterror())}")
+            out[k - start] = _first_channel(self._input.read_image(self._format), self._input, self.path, k,
+                                            f"page {k}")
         return out
 
     def close(self):
@@ -237,21 +269,28 @@ class TiffReader(FrameReader):
 class ImageSequenceReader(FrameReader):
     """One image file per frame, in sorted (or pattern) order."""
 
-    def __init__(self, files: list, path: str, bits: int | None = None, full_scale: float | None = None):
+    def __init__(self, files: list, path: str, bits: int | None = None, full_scale: float | None = None,
+                 skip_outputs: bool = False):
+        """``skip_outputs``: leave out EXRs that nuc-warp wrote and that are
+        not frames (``nucwarp:`` metadata without ``nucwarp:frame``)."""
         import OpenImageIO as oiio
 
-        self.path, self.files = path, [os.path.abspath(f) for f in files]
+        self.path = path
         self.name = _sequence_name(path)
-        if not files:
-            raise InputError(f"{path}: empty input (no image files match)")
+        for f in files:
+            check_utf8_path(f)
         shapes = {}
         dtypes = set()
+        kept = []
         for f in files:
             inp = oiio.ImageInput.open(f)
             if inp is None:
-                raise InputError(f"{f}: cannot open ({oiio.geterror()})")
+                raise InputError(f"{f}: cannot open ({_oiio_reason(oiio.geterror())})")
             spec = inp.spec()
             inp.close()
+            if skip_outputs and _is_nucwarp_non_frame(spec):
+                continue
+            kept.append(f)
             shapes.setdefault((spec.height, spec.width), f)
             dtypes.add(_spec_dtype(spec))
         if len(shapes) > 1:
@@ -261,11 +300,14 @@ class ImageSequenceReader(FrameReader):
             )
         if len(dtypes) > 1:
             raise InputError(f"{path}: mixed sample types {sorted(str(d) for d in dtypes)}")
+        if not kept:
+            raise InputError(f"{path}: empty input (no image files match)")
         (height, width), = shapes
+        self.files = [os.path.abspath(f) for f in kept]
         self.dtype = dtypes.pop()
         self.full_scale = float(full_scale) if full_scale else default_full_scale(self.dtype, bits)
-        self._set_shape(len(files), height, width)
-        self._files = list(files)
+        self._set_shape(len(kept), height, width)
+        self._files = kept
 
     def read_counts(self, start, stop):
         import OpenImageIO as oiio
@@ -275,9 +317,13 @@ class ImageSequenceReader(FrameReader):
             f = self._files[k]
             inp = oiio.ImageInput.open(f)
             if inp is None:
-                raise InputError(f"{f}: cannot open ({oiio.geterror()})")
+                raise InputError(f"{f}: cannot read frame {k}: {_oiio_reason(oiio.geterror())}")
             try:
-                out[k - start] = _first_channel(inp.read_image(_read_format(inp.spec())), f, 0)
+                spec = inp.spec()
+                if (spec.height, spec.width) != (self.height, self.width):
+                    raise InputError(f"{f}: frame {k} is now {spec.height}x{spec.width}, expected "
+                                     f"{self.height}x{self.width} (the file changed during the run)")
+                out[k - start] = _first_channel(inp.read_image(_read_format(spec)), inp, f, k)
             finally:
                 inp.close()
         return out
@@ -306,10 +352,11 @@ def open_sequence(path: str, *, shape: tuple | None = None, dtype: str | None = 
         raise InputError(f"full scale must be a positive number, got {full_scale}")
     kw = dict(bits=bits, full_scale=full_scale)
     if _is_pattern(path):
-        return ImageSequenceReader(_expand_pattern(path), path, **kw)
+        return ImageSequenceReader(_expand_pattern(path), path, skip_outputs=True, **kw)
     if os.path.isdir(path):
-        files = sorted(os.path.join(path, f) for f in os.listdir(path) if f.lower().endswith(IMAGE_EXTENSIONS))
-        return ImageSequenceReader(files, path, **kw)
+        files = sorted((os.path.join(path, f) for f in os.listdir(path)
+                        if f.lower().endswith(IMAGE_EXTENSIONS) and _may_be_frame(f)), key=natural_key)
+        return ImageSequenceReader(files, path, skip_outputs=True, **kw)
     if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
     ext = os.path.splitext(path)[1].lower()
@@ -344,18 +391,49 @@ def _is_pattern(path: str) -> bool:
 
 
 def _expand_pattern(path: str) -> list:
-    if _PRINTF.search(path):
-        files = []
-        first = None
-        for k in range(0, 1_000_000):
-            f = _PRINTF.sub(lambda m: ("%" + m.group(1) + "d") % k, path)
-            if os.path.exists(f):
-                files.append(f)
-                first = k if first is None else first
-            elif first is not None or k > 1:
-                break
-        return files
-    return sorted(glob.glob(path))
+    """The files of a glob (natural order) or of a printf pattern (index order,
+    from whatever index comes first; a gap is an error naming the first
+    missing index)."""
+    if not _PRINTF.search(path):
+        return sorted((f for f in glob.glob(path) if _may_be_frame(os.path.basename(f))), key=natural_key)
+    folder, name = os.path.split(path)
+    if _PRINTF.search(folder):
+        raise InputError(f"{path}: a printf pattern (%d) is supported in the file name only")
+    parts = _PRINTF.split(name)  # literal, width, literal, width, ... literal
+    regex = "".join(re.escape(p) if i % 2 == 0 else r"(\d+)" for i, p in enumerate(parts))
+    indices = {}
+    try:
+        names = os.listdir(folder or ".")
+    except (FileNotFoundError, NotADirectoryError):
+        names = []
+    for f in names:
+        m = re.fullmatch(regex, f)
+        if m is None:
+            continue
+        k = int(m.group(1))
+        if _PRINTF.sub(lambda g: ("%" + g.group(1) + "d") % k, name) == f:  # exact padding, one index
+            indices[k] = os.path.join(folder, f)
+    if not indices:
+        return []
+    found = sorted(indices)
+    for expected, k in enumerate(found, start=found[0]):
+        if k != expected:
+            missing = _PRINTF.sub(lambda g: ("%" + g.group(1) + "d") % expected, name)
+            raise InputError(f"{path}: index {expected} is missing ({missing}): the pattern holds indices "
+                             f"{found[0]}..{expected - 1} then {k}..{found[-1]} ({len(found)} files); "
+                             f"fill the gap or use a glob")
+    return [indices[k] for k in found]
+
+
+def _may_be_frame(name: str) -> bool:
+    """Not a hidden file (e.g. a writer's temporary file) nor a nuc-warp
+    output that is not a frame."""
+    return not name.startswith(".") and name.lower() not in NON_FRAME_OUTPUTS
+
+
+def _is_nucwarp_non_frame(spec) -> bool:
+    names = {a.name for a in spec.extra_attribs}
+    return any(n.startswith("nucwarp:") for n in names) and "nucwarp:frame" not in names
 
 
 def _stem(path: str) -> str:
@@ -384,9 +462,15 @@ def _read_format(spec) -> str:
     return "float" if name == "half" else name
 
 
-def _first_channel(pixels, path: str, index: int) -> np.ndarray:
-    if pixels is None:
-        import OpenImageIO as oiio
+def _oiio_reason(text: str) -> str:
+    """OpenImageIO's error text on one line (it may hold several)."""
+    lines = [line.strip() for line in (text or "").splitlines() if line.strip()]
+    return "; ".join(dict.fromkeys(lines)) or "unknown reason"
 
-        raise InputError(f"{path}: cannot read image {index} ({oiio.geterror()})")
+
+def _first_channel(pixels, inp, path: str, frame: int, where: str = "") -> np.ndarray:
+    if pixels is None:
+        where = f" ({where})" if where else ""
+        raise InputError(f"{path}: cannot read frame {frame}{where}: {_oiio_reason(inp.geterror())} "
+                         f"(truncated or corrupt file?)")
     return pixels[..., 0] if pixels.ndim == 3 else pixels

@@ -36,7 +36,7 @@ class RLSEstimator(Estimator):
         batch, height, width, device, sample_every: see ``Estimator``.
         forgetting: lambda in (0, 1].
         delta: P0 = delta * I (> 0).
-        window: odd size of the low-pass filter (k x k, separable).
+        window: odd size >= 3 of the low-pass filter (k x k, separable).
         filter: ``box`` or ``gaussian``; ``sigma`` the Gaussian's std, pixels.
         p_bounds: (min, max) of P's diagonal (the guard in kernels/rls.py);
             default (1e-9, max(1e4, 10*delta)).
@@ -60,6 +60,9 @@ class RLSEstimator(Estimator):
             raise InputError(f"forgetting factor must be in (0, 1], got {forgetting}")
         if not delta > 0:
             raise InputError(f"delta must be > 0, got {delta}")
+        if window < 3:  # d = the frame itself: the error is 0 and g, o never move
+            raise InputError(f"RLS window must be an odd size >= 3 (a window of 1 filters nothing, so the "
+                             f"correction stays the identity), got {window}")
         if window > min(height, width):
             raise InputError(f"RLS window {window} is larger than the {height}x{width} frame")
         taps = filter_taps(window, filter, sigma)
