@@ -192,6 +192,7 @@ def _run_correct(args) -> int:
 
 
 def _run_model(args) -> int:
+    from .correct import probe_output_folder
     from .report import markdown, report_targets, run_model, write_report
     from .sample import sample_reader
 
@@ -208,6 +209,7 @@ def _run_model(args) -> int:
             scene = z["scene"]
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     report_targets(args.output, methods, args.overwrite)  # refuse before the run, not after it
+    probe_output_folder(args.output)
     params = {"lms": {"step": args.lr}, "rls": {"forgetting": args.forgetting}, "statistical": {"block": args.block}}
     report = run_model(reader, methods=methods, estimator=args.estimator, centre=args.centre, device=args.device,
                        sample_every=args.sample_every, method_params=params, scene=scene, chunk_frames=args.chunk,

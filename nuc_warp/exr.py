@@ -26,6 +26,8 @@ PIXEL_TYPES = ("half", "float")
 _PARTIAL = re.compile(r"\.(?P<name>.+?)(?:\.(?P<pid>\d+))?\.partial\.exr")
 # below this many free bytes, a failed write is reported as a full disk
 _DISK_FULL_BYTES = 1 << 20
+# below this many (or 64 files' worth), a written file is read back before it is renamed into place
+_NEARLY_FULL_BYTES = 64 << 20
 
 log = logging.getLogger(__name__)
 
@@ -111,23 +113,52 @@ def write_exr(path: str, image: np.ndarray, *, pixel_type: str = "half", compres
             ok, err = False, out.geterror()
         if not ok:
             raise _write_error(path, folder, err)
+        if _nearly_full(folder, os.path.getsize(tmp)) and not _readable(tmp):
+            # OpenImageIO may report success for a file cut short by a full disk
+            raise _write_error(path, folder, "the file came out truncated", disk_full=True)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
 
 
-def _write_error(path: str, folder: str, reason: str) -> OSError:
+def _free_bytes(folder: str) -> int | None:
+    try:
+        st = os.statvfs(folder or ".")
+    except OSError:
+        return None
+    return st.f_bavail * st.f_frsize
+
+
+def _nearly_full(folder: str, file_bytes: int) -> bool:
+    """Free space so low that concurrent writes may have hit a full disk (each
+    writer thread's temporary file is freed again when its write fails)."""
+    free = _free_bytes(folder)
+    return free is not None and free < max(_NEARLY_FULL_BYTES, 64 * file_bytes)
+
+
+def _readable(path: str) -> bool:
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        oiio.geterror()
+        return False
+    try:
+        return inp.read_image("float") is not None
+    finally:
+        inp.geterror()
+        inp.close()
+
+
+def _write_error(path: str, folder: str, reason: str, disk_full: bool = False) -> OSError:
     """OpenImageIO reports no errno: a nearly full file system is named as the
     cause, since a full disk is by far the likeliest one."""
     reason = "; ".join(line.strip() for line in (reason or "unknown reason").splitlines() if line.strip())
-    try:
-        st = os.statvfs(folder or ".")
-        free = st.f_bavail * st.f_frsize
-    except OSError:
-        free = None
-    if free is not None and free < _DISK_FULL_BYTES:
-        return OSError(errno.ENOSPC, f"no space left on device ({free} bytes free)", path)
+    free = _free_bytes(folder)
+    if disk_full or (free is not None and free < _DISK_FULL_BYTES):
+        return OSError(errno.ENOSPC, f"no space left on device ({free} bytes free; {reason})"
+                       if disk_full else f"no space left on device ({free} bytes free)", path)
     return OSError(errno.EIO, f"write failed ({reason})", path)
 
 

@@ -29,7 +29,7 @@ import numpy as np
 import warp as wp
 
 from . import __version__
-from .correct import default_device, make_estimator, progress_bar
+from .correct import make_estimator, progress_bar, resolve_device
 from .errors import InputError
 from .estimator import to_device_frames
 from .exr import write_exr
@@ -84,7 +84,7 @@ def run_model(reader, *, methods=METHODS, estimator: str = "centered", centre: s
         raise InputError(f"sample interval must be >= 1 frame, got {sample_every}")
     if scene is not None and np.shape(scene) != reader.shape:
         raise InputError(f"true scene shape {np.shape(scene)} differs from the sequence's {reader.shape}")
-    device = wp.get_device(device or default_device())
+    device = resolve_device(device)
     method_params = {m: dict((method_params or {}).get(m, {})) for m in methods}
     num_frames, height, width = reader.shape
     reader.validate()
