@@ -251,6 +251,7 @@ class TiffReader(FrameReader):
         self._format = _read_format(spec)
         self.full_scale = float(full_scale) if full_scale else default_full_scale(self.dtype, bits)
         self._set_shape(pages, spec.height, spec.width)
+        self.read_counts(pages - 1, pages)  # a file cut short loses its last page's data: refuse it now
 
     def read_counts(self, start, stop):
         out = np.empty((stop - start, self.height, self.width), dtype=self.dtype)

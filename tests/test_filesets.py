@@ -133,13 +133,11 @@ def test_read_errors_name_the_file_the_frame_and_a_reason(tmp_path):
         assert out.open(path, spec, "AppendSubimage" if k else "Create"), out.geterror()
         assert out.write_image(frame[:, :, None])
     out.close()
+    np.testing.assert_array_equal(open_sequence(path).read_counts(0, 12), frames)
     data = open(path, "rb").read()
-    open(path, "wb").write(data[: int(len(data) * 0.7)])  # the last pages' data is cut
-    r = open_sequence(path)
-    good = r.num_frames - 1
-    np.testing.assert_array_equal(r.read_counts(0, good), frames[:good])
-    with pytest.raises(InputError, match=rf"multi.tif: cannot read frame {good} \(page {good}\): TIFF.*\(truncated"):
-        r.read_counts(0, r.num_frames)
+    open(path, "wb").write(data[: int(len(data) * 0.7)])  # the last pages are cut: the file still opens
+    with pytest.raises(InputError, match=r"multi.tif: cannot read frame 8 \(page 8\): TIFF.*\(truncated"):
+        open_sequence(path)  # refused at once, before any output, not at frame 8
 
     (tmp_path / "seq").mkdir()
     for k in range(12):
