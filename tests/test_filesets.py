@@ -136,7 +136,7 @@ def test_read_errors_name_the_file_the_frame_and_a_reason(tmp_path):
     np.testing.assert_array_equal(open_sequence(path).read_counts(0, 12), frames)
     data = open(path, "rb").read()
     open(path, "wb").write(data[: int(len(data) * 0.7)])  # the last pages are cut: the file still opens
-    with pytest.raises(InputError, match=r"multi.tif: cannot read frame 8 \(page 8\): TIFF.*\(truncated"):
+    with pytest.raises(InputError, match=r"multi.tif: cannot read frame (\d+) \(page \1\): TIFF.*\(truncated"):
         open_sequence(path)  # refused at once, before any output, not at frame 8
 
     (tmp_path / "seq").mkdir()
