@@ -118,7 +118,9 @@ def simulate_sequence(num_frames: int = 200, height: int = 64, width: int = 80, 
     if bits is not None and not 1 <= bits <= 16:
         raise InputError(f"bits must be in 1..16 (uint16 output) or None, got {bits}")
     rng = np.random.default_rng(seed)
-    block_length = int(block_length or num_frames)
+    if block_length is not None and block_length < 1:  # 0 is not "not given"
+        raise InputError(f"block length must be >= 1 frame, got {block_length}")
+    block_length = num_frames if block_length is None else int(block_length)
     num_blocks = -(-num_frames // block_length)
     tmin, tmax = scene_range
     scene_frames = _scene(scene, num_frames, height, width, rng, tmin, tmax, velocity, jitter, smoothness)

@@ -104,6 +104,19 @@ def test_cuda_without_a_gpu_is_one_line(inputs):
             resolve_device(name)
 
 
+def test_zero_is_not_a_missing_option(tmp_path):
+    from nuc_warp.simulate import simulate_sequence
+
+    assert simulate_sequence(6, 4, 4, block_length=2).block_length == 2
+    for bad in (0, -3):
+        with pytest.raises(InputError, match=f"block length must be >= 1 frame, got {bad}"):
+            simulate_sequence(6, 4, 4, block_length=bad)
+    args = cli.build_parser().parse_args(["correct", "--window", "0"])
+    assert cli.method_parameters(args)["window"] == 0
+    args = cli.build_parser().parse_args(["correct", "--method", "rls"])
+    assert cli.method_parameters(args)["window"] == 5
+
+
 def test_resolve_device():
     assert resolve_device("cpu").is_cpu and resolve_device(" CPU ").is_cpu
     for bad in ("gpu", "cuda:x", "cuda0", ""):
