@@ -21,7 +21,7 @@ def filter_taps(window: int, kind: str = "box", sigma: float | None = None) -> n
         raise InputError(f"filter must be one of {FILTERS}, got '{kind}'")
     if kind == "box":
         return np.ones(window, dtype=np.float32)
-    sigma = float(sigma) if sigma else window / 6.0
+    sigma = window / 6.0 if sigma is None else float(sigma)  # 0 is an error, not the default
     if not sigma > 0:
         raise InputError(f"Gaussian sigma must be > 0, got {sigma}")
     t = np.arange(window) - window // 2

@@ -111,6 +111,10 @@ def test_zero_is_not_a_missing_option(tmp_path):
     for bad in (0, -3):
         with pytest.raises(InputError, match=f"block length must be >= 1 frame, got {bad}"):
             simulate_sequence(6, 4, 4, block_length=bad)
+    from nuc_warp.rls import filter_taps
+
+    with pytest.raises(InputError, match="sigma must be > 0, got 0.0"):
+        filter_taps(5, "gaussian", 0.0)
     args = cli.build_parser().parse_args(["correct", "--window", "0"])
     assert cli.method_parameters(args)["window"] == 0
     args = cli.build_parser().parse_args(["correct", "--method", "rls"])
