@@ -72,7 +72,9 @@ def inputs(tmp_path):
 
 
 def tree(root):
-    return sorted(os.path.relpath(os.path.join(d, f), root) for d, _, files in os.walk(root) for f in files + _)
+    """Every file and folder below ``root``."""
+    return sorted(os.path.relpath(os.path.join(d, name), root) for d, dirs, files in os.walk(root)
+                  for name in dirs + files)
 
 
 @pytest.mark.parametrize("args,message", [
