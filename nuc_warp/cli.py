@@ -307,13 +307,13 @@ def main(argv=None) -> int:
         runners = {"correct": _run_correct, "model": _run_model, "simulate": _run_simulate}
         return runners[args.command](args)
     except InputError as exc:
-        return _fail(exc)
-    except KeyboardInterrupt:
-        return _fail("interrupted (outputs written so far are complete files)", 130)
-    except Terminated:
-        return _fail("terminated (outputs written so far are complete files)", 143)
+        return _fail(exc, notes=exc)
+    except KeyboardInterrupt as exc:
+        return _fail("interrupted (outputs written so far are complete files)", 130, notes=exc)
+    except Terminated as exc:
+        return _fail("terminated (outputs written so far are complete files)", 143, notes=exc)
     except OSError as exc:  # the environment: permissions, a full disk, a file that vanished
-        return _fail(_os_error_text(exc))
+        return _fail(_os_error_text(exc), notes=exc)
     except MemoryError:
         return _fail("out of memory: use a smaller --chunk or fewer inputs per run")
     except Exception as exc:  # a bug: one line unless --debug asks for the traceback
@@ -332,12 +332,14 @@ def _main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
-def _fail(message, status: int = 2) -> int:
+def _fail(message, status: int = 2, notes: BaseException | None = None) -> int:
     """Print ``nuc-warp: error: message`` on one line (paths with non-UTF-8
-    bytes as \\xNN escapes) and return the exit status."""
+    bytes as \\xNN escapes), followed by the exception's notes (e.g. how far
+    an interrupted run got and how to resume it), and return the exit status."""
     from .io import display_path
 
-    text = " ".join(display_path(str(message)).split("\n"))
+    message = "; ".join([str(message), *getattr(notes, "__notes__", [])])
+    text = " ".join(display_path(message).split("\n"))
     print(f"nuc-warp: error: {text}", file=sys.stderr)
     return status
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import os
 import time
 import uuid
@@ -396,9 +395,13 @@ class GroupRecord:
                 pass
         m = self.manifests[0]
         where = f"checkpoint at frame {m['checkpoint']['frame']}" if m["checkpoint"] else "no checkpoint yet"
-        logging.warning("%s: run incomplete, %d of %d frames written (%s); the same command with --resume "
-                        "continues it", ", ".join(self.folders), min(self.prefix(b) for b in range(len(self.folders))),
-                        m["frames_in"], where)
+        # a note on the exception, not a log line: the CLI prints both on its one error line
+        note = (f"{', '.join(self.folders)}: run incomplete, {min(self.prefix(b) for b in range(len(self.folders)))} "
+                f"of {m['frames_in']} frames written ({where}); the same command with --resume continues it")
+        try:
+            exc.add_note(note)
+        except AttributeError:  # Python 3.10
+            exc.__notes__ = [*getattr(exc, "__notes__", []), note]
 
     def complete(self, infos: list) -> None:
         """Every frame and parameters.exr are on disk: status ``complete`` (the

@@ -2,6 +2,7 @@
 written where it can be: the CLI through a subprocess, the driver in-process."""
 
 import contextlib
+import json
 import logging
 import os
 import shutil
@@ -168,9 +169,10 @@ def test_disk_full_on_a_small_tmpfs(tmp_path):
         assert "no space left on device" in line and "cannot write frame " in line
         index = int(line.split("cannot write frame ")[1].split(":")[0])
         assert f"frame_{index:06d}.exr" in line and 0 < index < 60
+        assert "the same command with --resume continues it" in line
         names = os.listdir(tmp_path / "small" / "out")
         assert not [n for n in names if "partial" in n]
-        for n in names:  # every file left is a complete frame
+        for n in (n for n in names if n.endswith(".exr")):  # every frame left is complete
             pixels, attrs = read_exr(str(tmp_path / "small" / "out" / n))
             assert pixels.shape == (64, 64, 1) and n == f"frame_{attrs['nucwarp:frame']:06d}.exr"
 
@@ -250,8 +252,13 @@ def test_signal_stops_the_run_cleanly(tmp_path, sig, status, word):
     assert proc.returncode == status, stderr
     lines = stderr.splitlines()
     assert len(lines) == 1 and word in lines[0] and "complete files" in lines[0], stderr
+    assert "--resume continues it" in lines[0]
     names = os.listdir(tmp_path / "out")
-    assert not [n for n in names if n.startswith(".")]  # no temporary file left behind
-    assert 40 <= len(names) < 20000 and "parameters.exr" not in names
-    for n in sorted(names)[-4:]:  # the last frames written are complete
+    # no temporary file left behind (a checkpoint may be there: it is what --resume reads)
+    assert not [n for n in names if n.startswith(".") and not n.startswith(".nuc-warp-checkpoint-")]
+    frames = sorted(n for n in names if n.startswith("frame_"))
+    assert 40 <= len(frames) < 20000 and "parameters.exr" not in names
+    with open(tmp_path / "out" / "run.json") as f:
+        assert json.load(f)["status"] == "incomplete"
+    for n in frames[-4:]:  # the last frames written are complete
         assert read_exr(str(tmp_path / "out" / n))[0].shape == (16, 16, 1)

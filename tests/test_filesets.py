@@ -73,7 +73,8 @@ def test_an_output_folder_of_nuc_warp_reads_back_as_its_frames_only(tmp_path):
     # read as input, then corrected again: 5 frames in, not 7
     summary = correct_sequences([open_sequence(str(out))], str(tmp_path / "again"), device="cpu")
     assert summary.frames_in == 5
-    assert sorted(os.listdir(tmp_path / "again")) == [f"frame_{k:06d}.exr" for k in range(5)] + ["parameters.exr"]
+    assert sorted(os.listdir(tmp_path / "again")) == [f"frame_{k:06d}.exr" for k in range(5)] + ["parameters.exr",
+                                                                                                "run.json"]
 
 
 def test_a_symlink_to_the_input_folder_is_the_input_folder(tmp_path):

@@ -141,7 +141,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
 
 
 @pytest.mark.parametrize("case", ["lms", "rls", "statistical", "noncausal"])
-def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, caplog, device, case):
+def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, device, case):
     method, params, _ = METHODS[case]
     path = write_sequence(tmp_path / "s.npy", 72, shape=(8, 16))
     kw = dict(method=method, device=device, method_params=params, chunk_frames=4)
@@ -159,7 +159,7 @@ def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, caplog, de
     checkpoint = m["checkpoint"]["frame"]
     assert 0 < checkpoint <= 37 and (case != "noncausal" or checkpoint % 16 == 0)
     assert f"run incomplete, 37 of 72 frames written (checkpoint at frame {checkpoint}); the same command with " \
-           "--resume continues it" in caplog.text
+           "--resume continues it" in " ".join(info.value.__notes__)
 
     monkeypatch.undo()  # space freed
     summary = correct_sequences([open_sequence(path, bits=14)], str(out), resume=True, **kw)
