@@ -31,12 +31,14 @@ def _add_input_options(p):
     p.add_argument("--full-scale", type=float, help="counts per normalised unit (overrides --bits)")
 
 
-def _open_input(args, path):
-    """open_sequence with the input options of ``_add_input_options``."""
+def _open_input(args, path, full_scale=None):
+    """open_sequence with the input options of ``_add_input_options``
+    (``full_scale`` overrides ``--full-scale``)."""
     from .io import open_sequence
 
     return open_sequence(path, shape=args.shape, dtype=args.dtype, header_bytes=args.header_bytes,
-                         frame_header_bytes=args.frame_header_bytes, bits=args.bits, full_scale=args.full_scale)
+                         frame_header_bytes=args.frame_header_bytes, bits=args.bits,
+                         full_scale=full_scale or args.full_scale)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -75,8 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--noncausal", action="store_true",
                     help="correct each block with its own estimate (reads the input twice)")
     c.add_argument("--chunk", type=int, default=32, help="frames per chunk (default 32)")
-    c.add_argument("--float", dest="pixel_type", action="store_const", const="float", default="half",
-                   help="write 32-bit float EXR (default: half)")
+    pixels = c.add_mutually_exclusive_group()
+    pixels.add_argument("--float", dest="pixel_type", action="store_const", const="float", default=None,
+                        help="write 32-bit float EXR (default: half, or float for float input and for counts "
+                             "whose full scale > 32752, which half cannot hold)")
+    pixels.add_argument("--half", dest="pixel_type", action="store_const", const="half",
+                        help="write half EXR even then; values beyond +-65504 are clamped (counted in the summary)")
     c.add_argument("--compression", default="zip", help="EXR compression (default zip; lossless only unless "
                                                         "--allow-lossy)")
     c.add_argument("--allow-lossy", action="store_true", help="allow a lossy EXR compression (dwaa, b44, ...)")
@@ -126,8 +132,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def method_parameters(args) -> dict:
-    """The chosen estimator's keyword parameters from the parsed options."""
+def method_parameters(args, full_scale: float | None = None) -> dict:
+    """The chosen estimator's keyword parameters from the parsed options;
+    ``full_scale``: the input's, for a float flat field (--noise-var-from),
+    whose variance must be in the same normalised units."""
     if args.method == "lms":
         return {"step": args.lr, "window": args.window or 3, "neighbourhood": args.neighbourhood,
                 "adaptive": args.adaptive}
@@ -139,6 +147,8 @@ def method_parameters(args) -> dict:
         from .statistical import temporal_noise_variance
 
         flat = _open_input(args, args.noise_var_from)
+        if flat.full_scale_source == "data" and full_scale:
+            flat = _open_input(args, args.noise_var_from, full_scale)
         noise_var = temporal_noise_variance(flat)
         print(f"read-noise variance from {args.noise_var_from}: {noise_var:.4g} (normalised units^2)",
               file=sys.stderr)
@@ -156,7 +166,7 @@ def _run_correct(args) -> int:
         readers = [sample_reader()]
         print(f"no INPUT: correcting the bundled sample ({readers[0].name}, {readers[0].num_frames} frames)",
               file=sys.stderr)
-    params = method_parameters(args)
+    params = method_parameters(args, readers[0].full_scale)
     summary = correct_sequences(readers, args.output, method=args.method, device=args.device, method_params=params,
                                 chunk_frames=args.chunk, pixel_type=args.pixel_type, compression=args.compression,
                                 allow_lossy=args.allow_lossy, units=args.units, overwrite=args.overwrite,

@@ -19,7 +19,7 @@ import warp as wp
 
 from . import __version__
 from .errors import InputError
-from .exr import FrameWriter, check_compression, write_exr
+from .exr import HALF_MAX, PIXEL_TYPES, FrameWriter, check_compression, write_exr
 from .lms import LMSEstimator
 from .pipeline import run_chunks
 from .rls import RLSEstimator
@@ -27,6 +27,9 @@ from .statistical import StatisticalEstimator
 
 ESTIMATORS = {"lms": LMSEstimator, "rls": RLSEstimator, "statistical": StatisticalEstimator}
 UNITS = ("counts", "normalized")
+# Corrected counts may exceed the full scale (a gain correction above 1): half
+# output is the default only while twice the full scale stays within half.
+HALF_HEADROOM = 2.0
 
 
 def default_device() -> str:
@@ -56,6 +59,11 @@ class SequenceSummary:
     roughness_raw: float = 0.0
     roughness_corrected: float = 0.0
     invalid_pixels: int | None = None
+    full_scale: float = 1.0
+    full_scale_source: str = ""
+    pixel_type: str = "half"
+    pixel_type_reason: str = ""  # why float was chosen by default ("" when given)
+    clamped_pixels: int = 0  # half output: pixels clamped to +-HALF_MAX
 
 
 @dataclass
@@ -83,8 +91,13 @@ class CorrectionSummary:
         out = []
         for s in self.sequences:
             invalid = "" if s.invalid_pixels is None else f"; {s.invalid_pixels} pixel(s) without a valid gain"
+            scale = f"; full scale {s.full_scale:.6g} from the data" if s.full_scale_source == "data" else ""
+            pixels = f"; float EXR ({s.pixel_type_reason})" if s.pixel_type_reason else ""
+            clamped = f"; {s.clamped_pixels} pixel(s) clamped to the half range +-{HALF_MAX:g}" \
+                if s.clamped_pixels else ""
             out.append(f"{s.name}: {s.frames_written}/{s.frames_in} frames -> {s.output}; mean roughness "
-                       f"raw {s.roughness_raw:.5f} corrected {s.roughness_corrected:.5f}{invalid}")
+                       f"raw {s.roughness_raw:.5f} corrected {s.roughness_corrected:.5f}{invalid}{scale}{pixels}"
+                       f"{clamped}")
         out.append(f"{self.method} on {self.device}: {self.frames_in} frames in, {self.frames_written} written, "
                    f"{self.seconds:.2f} s, {self.frames_per_second:.1f} frames/s")
         return out
@@ -102,8 +115,27 @@ def output_folders(readers: list, outdir: str) -> list:
     return [os.path.join(outdir, n) for n in names]
 
 
+def output_pixel_type(reader, units: str, pixel_type: str | None = None) -> tuple:
+    """The EXR pixel type of a sequence's frames and why, ``(type, reason)``.
+
+    Given ``half`` or ``float``, that (reason ""). By default half, except
+    float for float input (its precision is unknown: half keeps 11 bits, 0.25 K
+    steps at 300 K) and for counts whose full scale times HALF_HEADROOM exceeds
+    half's largest value (16-bit counts near full scale would become +Inf).
+    """
+    if pixel_type is not None:
+        if pixel_type not in PIXEL_TYPES:
+            raise InputError(f"pixel type must be one of {PIXEL_TYPES}, got '{pixel_type}'")
+        return pixel_type, ""
+    if reader.dtype.kind == "f":
+        return "float", "float input"
+    if units == "counts" and reader.full_scale * HALF_HEADROOM > HALF_MAX:
+        return "float", f"counts up to {HALF_HEADROOM:g} x full scale {reader.full_scale:g} exceed half's {HALF_MAX:g}"
+    return "half", ""
+
+
 def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device=None,
-                      method_params: dict | None = None, chunk_frames: int = 32, pixel_type: str = "half",
+                      method_params: dict | None = None, chunk_frames: int = 32, pixel_type: str | None = None,
                       compression: str = "zip", allow_lossy: bool = False, units: str = "counts",
                       overwrite: bool = False, progress: bool = False, writer_threads: int | None = None,
                       use_graphs: bool = True) -> CorrectionSummary:
@@ -118,7 +150,10 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         chunk_frames: frames read, copied and corrected per chunk; memory is
             bounded by the pipeline's rings (8 buffers of one chunk of the
             batch, each capped at 128 MB), not by the sequence length.
-        pixel_type, compression, allow_lossy: EXR encoding.
+        pixel_type, compression, allow_lossy: EXR encoding; pixel type
+            ``half``, ``float`` or None (per sequence, ``output_pixel_type``).
+            Half frames are clamped to +-HALF_MAX (counted in the summary),
+            so no frame holds an Inf.
         units: ``counts`` (corrected * full scale) or ``normalized``.
         overwrite: replace existing outputs.
         progress: show a tqdm progress bar with frames/s.
@@ -151,11 +186,13 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
             raise InputError(f"output folder {outdir} is the folder of input {r.path}: choose another one")
 
     writers = []
-    for r, folder in zip(readers, folders):
+    pixel_types = [output_pixel_type(r, units, pixel_type) for r in readers]
+    for r, folder, (ptype, _) in zip(readers, folders, pixel_types):
         attrs = {"nucwarp:source": os.path.abspath(r.path), "nucwarp:method": method,
                  "nucwarp:parameters": method_params, "nucwarp:version": __version__,
-                 "nucwarp:units": units, "nucwarp:full_scale": r.full_scale}
-        w = FrameWriter(folder, r.num_frames, pixel_type=pixel_type, compression=compression, attributes=attrs,
+                 "nucwarp:units": units, "nucwarp:full_scale": r.full_scale,
+                 "nucwarp:full_scale_source": r.full_scale_source}
+        w = FrameWriter(folder, r.num_frames, pixel_type=ptype, compression=compression, attributes=attrs,
                         overwrite=overwrite)
         w.check(protected)
         if not overwrite and os.path.exists(os.path.join(folder, "parameters.exr")):
@@ -179,6 +216,10 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         for shape, members in groups.items():
             _correct_group([readers[k] for k in members], [writers[k] for k in members], estimators[shape],
                            chunk_frames, units, summary, bar, pool, use_graphs)
+            for k, info in zip(members, summary.sequences[-len(members):]):
+                info.full_scale, info.full_scale_source = readers[k].full_scale, readers[k].full_scale_source
+                info.pixel_type, info.pixel_type_reason = pixel_types[k]
+                info.clamped_pixels = writers[k].clamped
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
         if bar is not None:

@@ -19,6 +19,7 @@ from .errors import InputError
 LOSSLESS_COMPRESSIONS = ("zip", "zips", "piz", "rle", "none")
 LOSSY_COMPRESSIONS = ("dwaa", "dwab", "pxr24", "b44", "b44a")
 PIXEL_TYPES = ("half", "float")
+HALF_MAX = 65504.0  # the largest finite half float
 
 
 def frame_name(index: int, digits: int = 6) -> str:
@@ -128,6 +129,11 @@ class FrameWriter:
         attributes: metadata written on every frame (the frame index is added).
         overwrite: replace existing outputs; otherwise they are an error,
             raised by ``check`` before anything is written.
+
+    Attributes:
+        written: frames written so far.
+        clamped: half output: pixels clamped to +-HALF_MAX so far (they would
+            be +-Inf in half).
     """
 
     def __init__(self, folder: str, num_frames: int, *, pixel_type: str = "half", compression: str = "zip",
@@ -141,6 +147,7 @@ class FrameWriter:
         self.attributes = {k: _attribute_value(v) for k, v in (attributes or {}).items()}
         self.overwrite = overwrite
         self.written = 0
+        self.clamped = 0
         self._lock = threading.Lock()
 
     def path(self, index: int) -> str:
@@ -167,8 +174,14 @@ class FrameWriter:
     def write(self, index: int, frame: np.ndarray) -> str:
         os.makedirs(self.folder, exist_ok=True)
         path = self.path(index)
+        clamped = 0
+        # two reductions (cheap beside the encoding) decide whether to clamp
+        if self.pixel_type == "half" and (frame.max() > HALF_MAX or frame.min() < -HALF_MAX):
+            clamped = int(np.count_nonzero(np.abs(frame) > HALF_MAX))
+            frame = np.clip(frame, -HALF_MAX, HALF_MAX)
         write_exr(path, frame, pixel_type=self.pixel_type, compression=self.compression,
                   attributes={**self.attributes, "nucwarp:frame": int(index)})
         with self._lock:  # writes come from a thread pool
             self.written += 1
+            self.clamped += clamped
         return path

@@ -3,8 +3,11 @@
 Every reader gives frames in chunks, as float32 in *normalised units*
 (``counts / full_scale``), so memory is bounded by the chunk size whatever the
 sequence length. ``full_scale`` is ``2**bits - 1`` for integer data (bits from
-the dtype unless given) and 1.0 for float data unless given; it is recorded in
-the outputs so that frames can be written back in counts.
+the dtype unless given); for float data without a given full scale it comes
+from the data (``data_full_scale``: a high percentile of |y| over the first
+frames), so float frames in counts, kelvin or 0..1 all reach the estimators in
+the same normalised range and their step sizes mean the same. It is recorded
+in the outputs so that frames are written back in the input's own units.
 
 Formats:
 
@@ -16,8 +19,10 @@ Formats:
   printf pattern (``frames/f%04d.exr``) or a directory, through OpenImageIO,
   with integer counts kept as integers (uint16 read as uint16).
 
-Float input holding NaN or Inf is an error (nothing is masked): ``validate``
-scans float sequences before any output is written.
+Float input holding NaN or Inf is an error (nothing is masked), and so are
+integer counts above the full scale (``--bits`` too small, or the wrong byte
+order): ``validate`` scans the sequence chunk by chunk before any output is
+written.
 """
 
 from __future__ import annotations
@@ -34,10 +39,18 @@ IMAGE_EXTENSIONS = (".exr", ".tif", ".tiff", ".png", ".pgm", ".ppm", ".dpx", ".h
 RAW_EXTENSIONS = (".raw", ".bin", ".dat", ".gray")
 RAW_DTYPES = ("u1", "u2", "u4", "f4")
 _PRINTF = re.compile(r"%(0?\d*)d")
+# Full scale of float data: this percentile of |y| over the first frames (at
+# most SCALE_FRAMES frames, SCALE_VALUES values sampled). A percentile rather
+# than the maximum, so that a few hot pixels do not shrink the scene's range.
+SCALE_PERCENTILE = 99.9
+SCALE_FRAMES = 32
+SCALE_VALUES = 1 << 20
+SCALE_READ_VALUES = 1 << 22  # fewer frames than SCALE_FRAMES when they are large
 
 
 def default_full_scale(dtype: np.dtype, bits: int | None = None) -> float:
-    """Value of 1.0 in normalised units for samples of ``dtype``.
+    """Value of 1.0 in normalised units for samples of ``dtype`` (1.0 for
+    float samples; readers use ``data_full_scale`` for those instead).
 
     Args:
         dtype: sample dtype of the source.
@@ -56,6 +69,18 @@ def default_full_scale(dtype: np.dtype, bits: int | None = None) -> float:
     raise InputError(f"unsupported sample dtype {dtype}: expected integer or float")
 
 
+def data_full_scale(frames: np.ndarray) -> float:
+    """Full scale of float frames from their own range: the SCALE_PERCENTILE
+    percentile of |y| over at most SCALE_VALUES evenly sampled finite values
+    (1.0 when there are none or all are 0). Normalised frames then lie
+    mostly in [-1, 1] whatever the units (counts, kelvin, radiance)."""
+    values = np.asarray(frames).reshape(-1)
+    values = values[:: max(1, values.size // SCALE_VALUES)]
+    values = np.abs(values[np.isfinite(values)], dtype=np.float64)
+    scale = float(np.percentile(values, SCALE_PERCENTILE)) if values.size else 0.0
+    return scale if scale > 0 and np.isfinite(scale) else 1.0
+
+
 class FrameReader:
     """A sequence of frames read in chunks.
 
@@ -65,7 +90,10 @@ class FrameReader:
         files: the input files (used to refuse writing over them).
         num_frames, height, width: sequence shape (T, H, W).
         dtype: sample dtype of the source.
-        full_scale: counts per normalised unit.
+        full_scale: counts (input units) per normalised unit.
+        full_scale_source: where it came from: ``given``, ``bits``, ``dtype``
+            (the integer dtype's maximum) or ``data`` (float input,
+            ``data_full_scale`` of the first frames).
     """
 
     name: str
@@ -76,6 +104,7 @@ class FrameReader:
     width: int
     dtype: np.dtype
     full_scale: float
+    full_scale_source: str
 
     @property
     def shape(self) -> tuple:
@@ -89,9 +118,12 @@ class FrameReader:
         """Frames [start, stop) as float32 normalised units, shape (n, H, W).
 
         Raises:
-            InputError: a float frame holds NaN or Inf.
+            InputError: a float frame holds NaN or Inf, or an integer frame a
+                count above the full scale.
         """
         counts = self.read_counts(start, stop)
+        if self._counts_can_exceed():
+            self._check_range(counts, start)
         if out is None:
             out = np.empty(counts.shape, dtype=np.float32)
         np.multiply(counts, np.float32(1.0 / self.full_scale), out=out, casting="unsafe")
@@ -107,24 +139,62 @@ class FrameReader:
             yield start, self.read(start, min(start + chunk_frames, self.num_frames))
 
     def validate(self, chunk_frames: int = 64) -> None:
-        """Check the whole sequence before any output is written: float data is
-        scanned for NaN/Inf, chunk by chunk."""
-        if self.dtype.kind == "f":
-            for start in range(0, self.num_frames, chunk_frames):
-                block = self.read_counts(start, min(start + chunk_frames, self.num_frames))
+        """Check the whole sequence before any output is written, chunk by
+        chunk: float data for NaN/Inf, integer counts for values above the full
+        scale (not scanned when the dtype cannot hold one, e.g. uint16 data
+        without --bits)."""
+        check_finite, check_range = self.dtype.kind == "f", self._counts_can_exceed()
+        if not (check_finite or check_range):
+            return
+        for start in range(0, self.num_frames, chunk_frames):
+            block = self.read_counts(start, min(start + chunk_frames, self.num_frames))
+            if check_finite:
                 self._check_finite(block, start)
+            if check_range:
+                self._check_range(block, start)
+
+    def frame_file(self, index: int) -> str:
+        """The file that holds frame ``index`` (for error messages)."""
+        return self.path
 
     def _check_finite(self, block: np.ndarray, start: int) -> None:
         finite = np.isfinite(block)
         if not finite.all():
             k, i, j = np.argwhere(~finite)[0]
             raise InputError(
-                f"{self.path}: frame {start + k} has a non-finite value ({block[k, i, j]}) at row {i}, "
-                f"column {j}; NaN/Inf input is not supported (replace bad pixels first)"
+                f"{self.frame_file(start + k)}: frame {start + k} has a non-finite value ({block[k, i, j]}) at "
+                f"row {i}, column {j}; NaN/Inf input is not supported (replace bad pixels first)"
             )
+
+    def _counts_can_exceed(self) -> bool:
+        return self.dtype.kind in "ui" and np.iinfo(self.dtype).max > self.full_scale
+
+    def _check_range(self, block: np.ndarray, start: int) -> None:
+        if block.size and block.max() > self.full_scale:
+            k, i, j = np.argwhere(block > self.full_scale)[0]
+            source = {"bits": " (from --bits)", "given": " (--full-scale)"}.get(self.full_scale_source, "")
+            raise InputError(
+                f"{self.frame_file(start + k)}: frame {start + k} has the count {block[k, i, j]} at row {i}, "
+                f"column {j}, above the full scale {self.full_scale:g}{source}; {self._range_hint()}"
+            )
+
+    def _range_hint(self) -> str:
+        return "check --bits or --full-scale"
 
     def close(self) -> None:
         pass
+
+    def _init_full_scale(self, full_scale: float | None, bits: int | None) -> None:
+        """Set ``full_scale`` (after ``_set_shape``: float input reads its
+        first frames)."""
+        if full_scale:
+            self.full_scale, self.full_scale_source = float(full_scale), "given"
+        elif bits is not None or self.dtype.kind != "f":
+            self.full_scale = default_full_scale(self.dtype, bits)
+            self.full_scale_source = "dtype" if bits is None else "bits"
+        else:
+            frames = min(self.num_frames, SCALE_FRAMES, max(1, SCALE_READ_VALUES // (self.height * self.width)))
+            self.full_scale, self.full_scale_source = data_full_scale(self.read_counts(0, frames)), "data"
 
     def _set_shape(self, num_frames: int, height: int, width: int) -> None:
         if num_frames < 1:
@@ -146,9 +216,9 @@ class ArrayReader(FrameReader):
         if frames.ndim != 3:
             raise InputError(f"{self.path}: expected frames of shape (T, H, W), got shape {frames.shape}")
         self.dtype = frames.dtype
-        self.full_scale = float(full_scale) if full_scale else default_full_scale(frames.dtype, bits)
         self._frames = frames
         self._set_shape(*frames.shape)
+        self._init_full_scale(full_scale, bits)
 
     def read_counts(self, start, stop):
         return self._frames[start:stop]
@@ -190,14 +260,20 @@ class RawReader(FrameReader):
             )
         num_frames = payload // record_bytes
         self.dtype = sample
-        self.full_scale = float(full_scale) if full_scale else default_full_scale(sample, bits)
         self._set_shape(num_frames, height, width)
         record = np.dtype([("header", f"V{frame_header_bytes}"), ("pixels", sample, (height, width))]) \
             if frame_header_bytes else np.dtype([("pixels", sample, (height, width))])
         self._records = np.memmap(path, dtype=record, mode="r", offset=header_bytes, shape=(num_frames,))
+        self._init_full_scale(full_scale, bits)
 
     def read_counts(self, start, stop):
         return self._records["pixels"][start:stop]
+
+    def _range_hint(self):
+        if self.dtype.itemsize == 1:
+            return super()._range_hint()
+        other = ("<" if self.dtype.byteorder == ">" else ">") + self.dtype.str[1:]
+        return f"check --bits or --full-scale, and the byte order (this file was read as {self.dtype.str}; try --dtype '{other}')"
 
 
 class TiffReader(FrameReader):
@@ -219,8 +295,8 @@ class TiffReader(FrameReader):
             pages += 1
         self.dtype = _spec_dtype(spec)
         self._format = _read_format(spec)
-        self.full_scale = float(full_scale) if full_scale else default_full_scale(self.dtype, bits)
         self._set_shape(pages, spec.height, spec.width)
+        self._init_full_scale(full_scale, bits)
 
     def read_counts(self, start, stop):
         out = np.empty((stop - start, self.height, self.width), dtype=self.dtype)
@@ -263,9 +339,12 @@ class ImageSequenceReader(FrameReader):
             raise InputError(f"{path}: mixed sample types {sorted(str(d) for d in dtypes)}")
         (height, width), = shapes
         self.dtype = dtypes.pop()
-        self.full_scale = float(full_scale) if full_scale else default_full_scale(self.dtype, bits)
         self._set_shape(len(files), height, width)
         self._files = list(files)
+        self._init_full_scale(full_scale, bits)
+
+    def frame_file(self, index):
+        return self._files[index]
 
     def read_counts(self, start, stop):
         import OpenImageIO as oiio

@@ -51,8 +51,11 @@ def test_raw_with_file_and_frame_headers(tmp_path, rng, dtype):
             f.write(frame.tobytes())
     r = open_sequence(str(path), shape=(6, 7), dtype=dtype, header_bytes=100, frame_header_bytes=32)
     assert r.shape == (4, 6, 7)
-    expected = frames.astype(np.float64) / (1.0 if np_dtype.kind == "f" else np.iinfo(np_dtype).max)
-    np.testing.assert_allclose(read_all(r, 3), expected, rtol=1e-6)
+    if np_dtype.kind == "f":  # the full scale of float data comes from the data
+        assert r.full_scale_source == "data" and r.full_scale == pytest.approx(np.percentile(frames, 99.9))
+    else:
+        assert r.full_scale_source == "dtype" and r.full_scale == np.iinfo(np_dtype).max
+    np.testing.assert_allclose(read_all(r, 3), frames.astype(np.float64) / r.full_scale, rtol=1e-6)
 
 
 def test_lepton_grabber_layout(tmp_path):
@@ -98,7 +101,7 @@ def test_exr_printf_pattern(tmp_path, rng):
     frames = rng.random((3, 8, 9)).astype(np.float32)
     for k, frame in enumerate(frames):
         write_exr(str(tmp_path / f"img{k:04d}.exr"), frame, pixel_type="float")
-    r = open_sequence(str(tmp_path / "img%04d.exr"))
+    r = open_sequence(str(tmp_path / "img%04d.exr"), full_scale=1.0)
     assert r.shape == (3, 8, 9) and r.full_scale == 1.0
     np.testing.assert_array_equal(read_all(r), frames)
 
