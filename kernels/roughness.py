@@ -4,6 +4,11 @@ rho(f) = (||h * f||_1 + ||h^T * f||_1) / ||f||_1 with h = [1, -1]: the sums of
 absolute horizontal and vertical first differences (valid part only, no
 padding) over the sum of absolute values. Sums are float64 per row; the host
 adds the H rows of each image, so the result is deterministic on every device.
+
+Each row also gets the count of its NaN/Inf values, at no cost per pixel: a
+row's sum of |f| is finite unless one of its values is not (or, on the CPU's
+float32 lanes, unless huge finite values overflow it), and only such a row is
+scanned again to count them. The driver stops a run on any (pipeline.py).
 """
 
 import warp as wp
@@ -19,8 +24,9 @@ def sum_roughness_rows(
     sums: wp.array(dtype=wp.float64),
 ):
     """Per row r of the stacked images (frames (R*W,), R = images * H): writes
-    sums[3r] = sum |f[i, j+1] - f[i, j]|, sums[3r+1] = sum |f[i+1, j] - f[i, j]|
-    (0 on an image's last row), sums[3r+2] = sum |f[i, j]|."""
+    sums[4r] = sum |f[i, j+1] - f[i, j]|, sums[4r+1] = sum |f[i+1, j] - f[i, j]|
+    (0 on an image's last row), sums[4r+2] = sum |f[i, j]|, sums[4r+3] = the
+    number of NaN/Inf f[i, j]."""
     r = wp.tid()
     i = r % height
     row = r * width
@@ -35,9 +41,15 @@ def sum_roughness_rows(
             horizontal += wp.float64(wp.abs(frames[row + j + 1] - v))
         if has_below:
             vertical += wp.float64(wp.abs(frames[row + width + j] - v))
-    sums[3 * r] = horizontal
-    sums[3 * r + 1] = vertical
-    sums[3 * r + 2] = absolute
+    nonfinite = wp.float64(0.0)
+    if not wp.isfinite(absolute):  # rare: count the row's NaN/Inf values
+        for j in range(width):
+            if not wp.isfinite(frames[row + j]):
+                nonfinite += wp.float64(1.0)
+    sums[4 * r] = horizontal
+    sums[4 * r + 1] = vertical
+    sums[4 * r + 2] = absolute
+    sums[4 * r + 3] = nonfinite
 
 
 # The CPU path: the same sums as C++ loops that clang vectorises (Warp 1.19
@@ -69,9 +81,15 @@ ROUGHNESS_ROW_CPP = r"""
         vs += dv < 0.0f ? -dv : dv;
         as += x < 0.0f ? -x : x;
     }
-    sums.data[3 * (long)r] = hs;
-    sums.data[3 * (long)r + 1] = vs;
-    sums.data[3 * (long)r + 2] = as;
+    // x - x is 0 for finite x, NaN for NaN/Inf (no fast-math on the CPU)
+    double nonfinite = 0.0;
+    if (as - as != 0.0) {  // rare: count the row's NaN/Inf values
+        for (int k = 0; k < W; ++k) nonfinite += f[k] - f[k] != 0.0f ? 1.0 : 0.0;
+    }
+    sums.data[4 * (long)r] = hs;
+    sums.data[4 * (long)r + 1] = vs;
+    sums.data[4 * (long)r + 2] = as;
+    sums.data[4 * (long)r + 3] = nonfinite;
 """
 
 

@@ -7,6 +7,8 @@ import warp as wp
 
 from .kernels import roughness as roughness_kernels
 
+SUMS_PER_ROW = 4  # launch_roughness: |horizontal|, |vertical|, |value| sums and the NaN/Inf count
+
 
 def roughness(frames: wp.array, height: int, width: int) -> np.ndarray:
     """Roughness of every image in a flat float32 device array of stacked
@@ -16,22 +18,29 @@ def roughness(frames: wp.array, height: int, width: int) -> np.ndarray:
         float64 (images,): (||h*f||_1 + ||h^T*f||_1) / ||f||_1, h = [1, -1],
         valid differences only; 0 for an all-zero image.
     """
-    sums = wp.empty(3 * (frames.shape[0] // width), dtype=wp.float64, device=frames.device)
+    sums = wp.empty(SUMS_PER_ROW * (frames.shape[0] // width), dtype=wp.float64, device=frames.device)
     launch_roughness(frames, height, width, sums)
     return roughness_from_sums(sums.numpy(), height)
 
 
 def launch_roughness(frames: wp.array, height: int, width: int, sums: wp.array) -> None:
-    """Launch the per-row partial sums of ``roughness`` into ``sums`` (float64,
-    at least 3 * rows) without waiting; read them with ``roughness_from_sums``."""
+    """Launch the per-row partial sums of ``roughness`` and the per-row NaN/Inf
+    counts into ``sums`` (float64, at least SUMS_PER_ROW * rows) without
+    waiting; read them with ``roughness_from_sums`` and ``nonfinite_from_sums``."""
     kernel = roughness_kernels.sum_roughness_rows_cpu if frames.device.is_cpu else roughness_kernels.sum_roughness_rows
     wp.launch(kernel, frames.shape[0] // width, inputs=[frames, height, width], outputs=[sums], device=frames.device)
 
 
 def roughness_from_sums(sums: np.ndarray, height: int) -> np.ndarray:
-    """Roughness per image from the row sums (3 * rows,) of ``launch_roughness``."""
-    s = np.asarray(sums).reshape(-1, height, 3).sum(axis=1)
-    return np.divide(s[:, 0] + s[:, 1], s[:, 2], out=np.zeros(len(s)), where=s[:, 2] > 0)
+    """Roughness per image from the row sums (SUMS_PER_ROW * rows,) of
+    ``launch_roughness`` (NaN for an image holding NaN/Inf)."""
+    s = np.asarray(sums).reshape(-1, height, SUMS_PER_ROW).sum(axis=1)
+    return np.divide(s[:, 0] + s[:, 1], s[:, 2], out=np.zeros(len(s)), where=s[:, 2] != 0)
+
+
+def nonfinite_from_sums(sums: np.ndarray, height: int) -> np.ndarray:
+    """NaN/Inf values per image (int64) from the row sums of ``launch_roughness``."""
+    return np.asarray(sums).reshape(-1, height, SUMS_PER_ROW)[:, :, 3].sum(axis=1).astype(np.int64)
 
 
 def roughness_numpy(images: np.ndarray) -> np.ndarray:

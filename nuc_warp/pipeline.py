@@ -29,8 +29,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .errors import InputError
 from .kernels import parameters as parameter_kernels
-from .metrics import launch_roughness, roughness_from_sums
+from .metrics import SUMS_PER_ROW, launch_roughness, nonfinite_from_sums, roughness_from_sums
 
 BUFFER_BYTES = 128 << 20  # the most one staging or output buffer holds
 # integer sources staged as raw counts and normalised on the GPU
@@ -86,6 +87,9 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
             this thread for each corrected chunk: corrected float32
             (n, B, H, W) (valid until the returned futures are done),
             roughness float64 (n, B). Returns a list of futures (the writes).
+            It is not called for a chunk holding a NaN/Inf corrected pixel
+            (counted on the device with the roughness sums): the run stops
+            with an InputError naming the sequence and the first such frame.
         scales: per batch member, a factor applied to the corrected frames
             before ``on_chunk`` (on the device on CUDA), e.g. the full scale.
         depth: chunks in flight between stages.
@@ -196,8 +200,10 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
         free_in.put(buf)
         n = job.stop - job.start
         rows = n * batch * height
-        rough_raw = roughness_from_sums(hs.sums_raw.numpy()[: 3 * rows], height).reshape(n, batch)
-        rough_corr = roughness_from_sums(hs.sums_corr.numpy()[: 3 * rows], height).reshape(n, batch)
+        sums_corr = hs.sums_corr.numpy()[: SUMS_PER_ROW * rows]
+        _check_finite(nonfinite_from_sums(sums_corr, height).reshape(n, batch), job.start, readers)
+        rough_raw = roughness_from_sums(hs.sums_raw.numpy()[: SUMS_PER_ROW * rows], height).reshape(n, batch)
+        rough_corr = roughness_from_sums(sums_corr, height).reshape(n, batch)
         host = hs.out.numpy()[: n * n_pix].reshape(n, batch, height, width)
         if rescale and not cuda:
             host *= scales[None, :, None, None]
@@ -259,8 +265,8 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
                 d2h.wait_event(ds.computed)
                 wp.copy(hs.out, corrected, count=count, stream=d2h)
                 rows = n * batch * height
-                wp.copy(hs.sums_raw, ds.sums_raw, count=3 * rows, stream=d2h)
-                wp.copy(hs.sums_corr, ds.sums_corr, count=3 * rows, stream=d2h)
+                wp.copy(hs.sums_raw, ds.sums_raw, count=SUMS_PER_ROW * rows, stream=d2h)
+                wp.copy(hs.sums_corr, ds.sums_corr, count=SUMS_PER_ROW * rows, stream=d2h)
                 d2h.record_event(ds.downloaded)
                 d2h.record_event(hs.ready)
                 # while the device works on this chunk, the previous one goes to the writers
@@ -292,7 +298,7 @@ class _HostSlot:
     def __init__(self, size, rows, dev):
         cuda = dev.is_cuda
         self.out = wp.empty(size, dtype=wp.float32, device="cpu", pinned=cuda)
-        self.sums_raw = wp.empty(3 * rows, dtype=wp.float64, device="cpu", pinned=cuda)
+        self.sums_raw = wp.empty(SUMS_PER_ROW * rows, dtype=wp.float64, device="cpu", pinned=cuda)
         self.sums_corr = wp.empty_like(self.sums_raw)
         self.pending = []
         self.ready = wp.Event(dev) if cuda else None  # its results have reached the host
@@ -306,10 +312,22 @@ class _DeviceSlot:
         self.frames = wp.empty(size, dtype=wp.float32, device=dev)
         self.counts = wp.empty(size, dtype=raw, device=dev) if raw else None
         self.out = wp.empty(size, dtype=wp.float32, device=dev)
-        self.sums_raw = wp.empty(3 * rows, dtype=wp.float64, device=dev)
+        self.sums_raw = wp.empty(SUMS_PER_ROW * rows, dtype=wp.float64, device=dev)
         self.sums_corr = wp.empty_like(self.sums_raw)
         self.graph = None
         self.uploaded, self.computed, self.downloaded = wp.Event(dev), wp.Event(dev), wp.Event(dev)
+
+
+def _check_finite(nonfinite: np.ndarray, start: int, readers: list) -> None:
+    """Stop before a chunk is written if any corrected pixel is NaN/Inf:
+    nonfinite (n, B) counts per frame and sequence of the chunk at ``start``."""
+    if nonfinite.any():
+        t, b = np.argwhere(nonfinite)[0]
+        raise InputError(
+            f"{readers[b].path}: the correction diverged at frame {start + t} ({nonfinite[t, b]} NaN/Inf corrected "
+            f"pixel(s)); stopped before writing frame {start} onward; check the method's parameters (e.g. a "
+            f"smaller --lr) and the input's units (--bits, --full-scale)"
+        )
 
 
 def _wait(futures) -> None:

@@ -17,7 +17,7 @@ def test_roughness_kernels_match_numpy(device, rng, kernel):
     for h, w in ((13, 17), (9, 640)):  # 640: the CPU kernel's float32 lanes within a row
         images = rng.uniform(-0.5, 1.0, (5, h, w)).astype(np.float32)
         frames = wp.array(images.ravel(), dtype=wp.float32, device=device)
-        sums = wp.empty(3 * 5 * h, dtype=wp.float64, device=device)
+        sums = wp.empty(4 * 5 * h, dtype=wp.float64, device=device)
         wp.launch(getattr(roughness_kernels, kernel), 5 * h, inputs=[frames, h, w], outputs=[sums], device=device)
         got = roughness_from_sums(sums.numpy(), h)
         np.testing.assert_allclose(got, roughness_numpy(images), rtol=1e-6)

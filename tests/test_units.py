@@ -8,12 +8,13 @@ import os
 
 import numpy as np
 import pytest
+import warp as wp
 
-from nuc_warp import InputError, open_sequence
+from nuc_warp import InputError, LMSEstimator, open_sequence
 from nuc_warp.correct import correct_sequences
 from nuc_warp.exr import read_exr
 from nuc_warp.io import ArrayReader
-from nuc_warp.metrics import mean_psnr
+from nuc_warp.metrics import SUMS_PER_ROW, mean_psnr, nonfinite_from_sums, roughness_from_sums, roughness_numpy
 from nuc_warp.simulate import simulate_sequence
 
 T, H, W = 120, 32, 40
@@ -181,3 +182,87 @@ def test_14bit_counts_stay_half(tmp_path):
     summary = correct_sequences([ArrayReader(sim.frames, name="s", bits=14)], str(out), device="cpu")
     assert summary.sequences[0].pixel_type == "half" and exr_format(out / "frame_000007.exr") == "half"
     assert "float EXR" not in summary.lines()[0]
+
+
+# --- a NaN/Inf corrected pixel stops the run before its chunk is written
+
+
+@pytest.mark.parametrize("kernel", ["sum_roughness_rows", "sum_roughness_rows_cpu"])
+def test_roughness_sums_count_nonfinite_pixels(device, rng, kernel):
+    from nuc_warp.kernels import roughness as roughness_kernels
+
+    if kernel.endswith("_cpu") and not wp.get_device(device).is_cpu:
+        pytest.skip("CPU path")
+    h, w = 6, 40  # 40: the CPU kernel's 16 lanes and its remainder loop
+    images = rng.uniform(-1.0, 1.0, (4, h, w)).astype(np.float32)
+    images[1, 2, 3], images[1, 2, 39], images[1, 5, 0] = np.nan, np.inf, -np.inf
+    images[3, 0, 17] = np.nan
+    images[2] *= np.float32(1e37)  # finite, but their float32 lane sums overflow on the CPU: no false count
+    sums = wp.empty(SUMS_PER_ROW * 4 * h, dtype=wp.float64, device=device)
+    frames = wp.array(images.ravel(), dtype=wp.float32, device=device)
+    wp.launch(getattr(roughness_kernels, kernel), 4 * h, inputs=[frames, h, w], outputs=[sums], device=device)
+    np.testing.assert_array_equal(nonfinite_from_sums(sums.numpy(), h), [0, 3, 0, 1])
+    rough = roughness_from_sums(sums.numpy(), h)
+    assert np.isnan(rough[[1, 3]]).all()  # never a finite roughness for such an image
+    np.testing.assert_allclose(rough[0], roughness_numpy(images[0]), rtol=1e-6)
+
+
+class PoisonedLMS(LMSEstimator):
+    """LMS whose gain turns NaN at one pixel of batch member 1 before frame
+    ``poison_at`` (a diverging estimator)."""
+
+    poison_at = 21
+
+    def poison(self):
+        p = self.height * self.width + 3 * self.width + 5  # member 1, row 3, column 5
+        wp.copy(self.gain, wp.array([np.nan], dtype=wp.float32, device=self.device), dest_offset=p, count=1)
+
+    def step(self, frames, frame_offset, corrected):
+        if self.frames_seen == self.poison_at:
+            self.poison()
+        super().step(frames, frame_offset, corrected)
+
+    def graph_safe(self, num_frames):
+        return self.poison_at == 0 and super().graph_safe(num_frames)  # a replay would not poison
+
+
+def poisoned_factory(poison_at):
+    def make(method, batch, height, width, device, **params):
+        est = PoisonedLMS(batch, height, width, device, **params)
+        est.poison_at = poison_at
+        if poison_at == 0:
+            est.poison()
+        return est
+    return make
+
+
+@pytest.mark.parametrize("poison_at", [0, 21])
+def test_diverging_correction_stops_before_writing_nonfinite_frames(tmp_path, device, monkeypatch, poison_at):
+    import nuc_warp.correct
+
+    monkeypatch.setattr(nuc_warp.correct, "make_estimator", poisoned_factory(poison_at))
+    readers = [ArrayReader(simulate_sequence(40, 12, 16, seed=s).frames, name=f"s{s}", bits=14) for s in range(2)]
+    out = tmp_path / "o"
+    first_unwritten = poison_at // 8 * 8  # chunks of 8 frames: the bad one is not written at all
+    with pytest.raises(InputError, match=rf"^s1: the correction diverged at frame {poison_at} \(1 NaN/Inf "
+                                         rf"corrected pixel\(s\)\); stopped before writing frame {first_unwritten}"):
+        correct_sequences(readers, str(out), device=device, chunk_frames=8, pixel_type="float")
+    for name in ("s0", "s1"):
+        written = sorted(os.listdir(out / name)) if (out / name).exists() else []
+        assert "parameters.exr" not in written
+        for f in written:
+            assert int(f[6:12]) < first_unwritten and np.isfinite(read_exr(str(out / name / f))[0]).all()
+
+
+def test_diverging_correction_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
+    import nuc_warp.correct
+    from nuc_warp.cli import main
+
+    monkeypatch.setattr(nuc_warp.correct, "make_estimator", poisoned_factory(21))
+    for s in range(2):
+        np.save(tmp_path / f"s{s}.npy", simulate_sequence(30, 12, 16, seed=s).frames)
+    code = main(["correct", str(tmp_path / "s0.npy"), str(tmp_path / "s1.npy"), "--bits", "14", "--chunk", "8",
+                 "-o", str(tmp_path / "o"), "--device", "cpu", "--quiet"])
+    lines = capsys.readouterr().err.splitlines()
+    assert code == 2 and len(lines) == 1, lines
+    assert lines[0].startswith("nuc-warp: error: ") and "s1.npy: the correction diverged at frame 21" in lines[0]
