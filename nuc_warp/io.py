@@ -118,12 +118,10 @@ class FrameReader:
         """Frames [start, stop) as float32 normalised units, shape (n, H, W).
 
         Raises:
-            InputError: a float frame holds NaN or Inf, or an integer frame a
-                count above the full scale.
+            InputError: a float frame holds NaN or Inf (integer counts above
+                the full scale are found by ``validate``, before the run).
         """
         counts = self.read_counts(start, stop)
-        if self._counts_can_exceed():
-            self._check_range(counts, start)
         if out is None:
             out = np.empty(counts.shape, dtype=np.float32)
         np.multiply(counts, np.float32(1.0 / self.full_scale), out=out, casting="unsafe")
