@@ -209,9 +209,10 @@ def test_roughness_sums_count_nonfinite_pixels(device, rng, kernel):
 
 class PoisonedLMS(LMSEstimator):
     """LMS whose gain turns NaN at one pixel of batch member 1 before frame
-    ``poison_at`` (a diverging estimator)."""
+    ``poison_at`` (a diverging estimator); None: poisoned before the run (its
+    chunks may then be captured in CUDA graphs)."""
 
-    poison_at = 21
+    poison_at = None
 
     def poison(self):
         p = self.height * self.width + 3 * self.width + 5  # member 1, row 3, column 5
@@ -223,15 +224,16 @@ class PoisonedLMS(LMSEstimator):
         super().step(frames, frame_offset, corrected)
 
     def graph_safe(self, num_frames):
-        return self.poison_at == 0 and super().graph_safe(num_frames)  # a replay would not poison
+        return self.poison_at is None and super().graph_safe(num_frames)  # a replay would not poison
 
 
 def poisoned_factory(poison_at):
     def make(method, batch, height, width, device, **params):
         est = PoisonedLMS(batch, height, width, device, **params)
-        est.poison_at = poison_at
         if poison_at == 0:
             est.poison()
+        else:
+            est.poison_at = poison_at
         return est
     return make
 
