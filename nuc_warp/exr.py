@@ -175,8 +175,14 @@ class FrameWriter:
         os.makedirs(self.folder, exist_ok=True)
         path = self.path(index)
         clamped = 0
-        # two reductions (cheap beside the encoding) decide whether to clamp
-        if self.pixel_type == "half" and (frame.max() > HALF_MAX or frame.min() < -HALF_MAX):
+        # two reductions (cheap beside the encoding): no NaN/Inf is written (the
+        # pipeline stops a run on non-finite normalised values; this catches
+        # finite ones that overflow when scaled to counts), and half clamps
+        high, low = frame.max(), frame.min()
+        if not (np.isfinite(high) and np.isfinite(low)):
+            raise InputError(f"{path}: frame {index} holds NaN/Inf in output units (the correction diverged); "
+                             f"not written")
+        if self.pixel_type == "half" and (high > HALF_MAX or low < -HALF_MAX):
             clamped = int(np.count_nonzero(np.abs(frame) > HALF_MAX))
             frame = np.clip(frame, -HALF_MAX, HALF_MAX)
         write_exr(path, frame, pixel_type=self.pixel_type, compression=self.compression,

@@ -268,3 +268,18 @@ def test_diverging_correction_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
     lines = capsys.readouterr().err.splitlines()
     assert code == 2 and len(lines) == 1, lines
     assert lines[0].startswith("nuc-warp: error: ") and "s1.npy: the correction diverged at frame 21" in lines[0]
+
+
+@pytest.mark.parametrize("pixel_type", ["half", "float"])
+def test_writer_refuses_nonfinite_frames(tmp_path, pixel_type):
+    from nuc_warp.exr import FrameWriter
+
+    w = FrameWriter(str(tmp_path), 3, pixel_type=pixel_type)
+    frame = np.full((4, 5), 1e5, np.float32)
+    w.write(0, frame)
+    assert w.clamped == (20 if pixel_type == "half" else 0)
+    for k, bad in ((1, np.inf), (2, np.nan)):
+        frame[2, 3] = bad
+        with pytest.raises(InputError, match=rf"frame {k} holds NaN/Inf in output units"):
+            w.write(k, frame)
+    assert sorted(os.listdir(tmp_path)) == ["frame_000000.exr"] and w.written == 1
