@@ -51,12 +51,14 @@ def _add_input_options(p):
     p.add_argument("--full-scale", type=float, help="counts per normalised unit (overrides --bits)")
 
 
-def _open_input(args, path):
-    """open_sequence with the input options of ``_add_input_options``."""
+def _open_input(args, path, full_scale=None):
+    """open_sequence with the input options of ``_add_input_options``
+    (``full_scale`` overrides ``--full-scale``)."""
     from .io import open_sequence
 
     return open_sequence(path, shape=args.shape, dtype=args.dtype, header_bytes=args.header_bytes,
-                         frame_header_bytes=args.frame_header_bytes, bits=args.bits, full_scale=args.full_scale)
+                         frame_header_bytes=args.frame_header_bytes, bits=args.bits,
+                         full_scale=full_scale or args.full_scale)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -105,8 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--noncausal", action="store_true",
                     help="correct each block with its own estimate (reads the input twice)")
     c.add_argument("--chunk", type=int, default=32, help="frames per chunk (default 32)")
-    c.add_argument("--float", dest="pixel_type", action="store_const", const="float", default="half",
-                   help="write 32-bit float EXR (default: half)")
+    pixels = c.add_mutually_exclusive_group()
+    pixels.add_argument("--float", dest="pixel_type", action="store_const", const="float", default=None,
+                        help="write 32-bit float EXR (default: half, or float for float input and for counts "
+                             "whose full scale > 32752, which half cannot hold)")
+    pixels.add_argument("--half", dest="pixel_type", action="store_const", const="half",
+                        help="write half EXR even then; values beyond +-65504 are clamped (counted in the summary)")
     c.add_argument("--compression", default="zip", help="EXR compression (default zip; lossless only unless "
                                                         "--allow-lossy)")
     c.add_argument("--allow-lossy", action="store_true", help="allow a lossy EXR compression (dwaa, b44, ...)")
@@ -165,14 +171,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def method_parameters(args, full_scale: float = 1.0) -> dict:
-    """The chosen estimator's keyword parameters from the parsed options;
-    options in input counts are divided by ``full_scale`` (counts per
-    normalised unit)."""
+def method_parameters(args, full_scale: float | None = None) -> dict:
+    """The chosen estimator's keyword parameters from the parsed options.
+    ``full_scale``: the inputs' counts per normalised unit; options in input
+    counts (``--gate``, ``--adaptive-scale``) are divided by it, and a float
+    flat field (``--noise-var-from``) is normalised with it, so that its
+    variance is in the same normalised units."""
     if args.method == "lms":
-        scale = None if args.adaptive_scale is None else args.adaptive_scale / full_scale
-        return {"step": args.lr, "window": 3 if args.window is None else args.window, "neighbourhood": args.neighbourhood,
-                "adaptive": args.adaptive, "adaptive_scale": scale, "gate": args.gate / full_scale}
+        counts = full_scale or 1.0
+        scale = None if args.adaptive_scale is None else args.adaptive_scale / counts
+        return {"step": args.lr, "window": 3 if args.window is None else args.window,
+                "neighbourhood": args.neighbourhood, "adaptive": args.adaptive, "adaptive_scale": scale,
+                "gate": args.gate / counts}
     if args.method == "rls":
         return {"forgetting": args.forgetting, "delta": args.delta,
                 "window": 5 if args.window is None else args.window, "filter": args.filter, "sigma": args.sigma}
@@ -181,6 +191,8 @@ def method_parameters(args, full_scale: float = 1.0) -> dict:
         from .statistical import temporal_noise_variance
 
         flat = _open_input(args, args.noise_var_from)
+        if flat.full_scale_source == "data" and full_scale:
+            flat = _open_input(args, args.noise_var_from, full_scale)
         noise_var = temporal_noise_variance(flat)
         print(f"read-noise variance from {args.noise_var_from}: {noise_var:.4g} (normalised units^2)",
               file=sys.stderr)
@@ -188,16 +200,15 @@ def method_parameters(args, full_scale: float = 1.0) -> dict:
             "smoothing": args.smoothing, "causal": not args.noncausal}
 
 
-def _counts_scale(args, readers) -> float:
-    """Counts per normalised unit for the options given in input counts
-    (``--gate``, ``--adaptive-scale``): the inputs' full scale."""
-    if args.method != "lms" or (not args.gate and args.adaptive_scale is None):
-        return 1.0
+def _inputs_full_scale(args, readers) -> float:
+    """The inputs' full scale (counts per normalised unit), for the options
+    given in input counts; they must agree when ``--gate`` or
+    ``--adaptive-scale`` is given."""
     scales = sorted({r.full_scale for r in readers})
-    if len(scales) > 1:
+    if len(scales) > 1 and args.method == "lms" and (args.gate or args.adaptive_scale is not None):
         raise InputError(f"--gate and --adaptive-scale are in input counts, but the inputs have different full "
                          f"scales ({', '.join(f'{s:g}' for s in scales)}): correct them in separate runs")
-    return scales[0]
+    return readers[0].full_scale
 
 
 def _run_correct(args) -> int:
@@ -210,7 +221,7 @@ def _run_correct(args) -> int:
         readers = [sample_reader()]
         print(f"no INPUT: correcting the bundled sample ({readers[0].name}, {readers[0].num_frames} frames)",
               file=sys.stderr)
-    params = method_parameters(args, _counts_scale(args, readers))
+    params = method_parameters(args, _inputs_full_scale(args, readers))
     summary = correct_sequences(readers, args.output, method=args.method, device=args.device, method_params=params,
                                 chunk_frames=args.chunk, pixel_type=args.pixel_type, compression=args.compression,
                                 allow_lossy=args.allow_lossy, units=args.units, overwrite=args.overwrite,

@@ -31,6 +31,8 @@ _NEARLY_FULL_BYTES = 64 << 20
 
 log = logging.getLogger(__name__)
 
+HALF_MAX = 65504.0  # the largest finite half float
+
 
 def frame_name(index: int, digits: int = 6) -> str:
     """File name of corrected frame ``index``: ``frame_000042.exr``."""
@@ -256,6 +258,11 @@ class FrameWriter:
         attributes: metadata written on every frame (the frame index is added).
         overwrite: replace existing outputs; otherwise they are an error,
             raised by ``check`` before anything is written.
+
+    Attributes:
+        written: frames written so far.
+        clamped: half output: pixels clamped to +-HALF_MAX so far (they would
+            be +-Inf in half).
     """
 
     def __init__(self, folder: str, num_frames: int, *, pixel_type: str = "half", compression: str = "zip",
@@ -269,6 +276,7 @@ class FrameWriter:
         self.attributes = {k: _attribute_value(v) for k, v in (attributes or {}).items()}
         self.overwrite = overwrite
         self.written = 0
+        self.clamped = 0
         self._lock = threading.Lock()
 
     def path(self, index: int) -> str:
@@ -294,6 +302,17 @@ class FrameWriter:
     def write(self, index: int, frame: np.ndarray) -> str:
         os.makedirs(self.folder, exist_ok=True)
         path = self.path(index)
+        clamped = 0
+        # two reductions (cheap beside the encoding): no NaN/Inf is written (the
+        # pipeline stops a run on non-finite normalised values; this catches
+        # finite ones that overflow when scaled to counts), and half clamps
+        high, low = frame.max(), frame.min()
+        if not (np.isfinite(high) and np.isfinite(low)):
+            raise InputError(f"{path}: frame {index} holds NaN/Inf in output units (the correction diverged); "
+                             f"not written")
+        if self.pixel_type == "half" and (high > HALF_MAX or low < -HALF_MAX):
+            clamped = int(np.count_nonzero(np.abs(frame) > HALF_MAX))
+            frame = np.clip(frame, -HALF_MAX, HALF_MAX)
         try:
             write_exr(path, frame, pixel_type=self.pixel_type, compression=self.compression,
                       attributes={**self.attributes, "nucwarp:frame": int(index)})
@@ -301,4 +320,5 @@ class FrameWriter:
             raise OSError(exc.errno, f"cannot write frame {index}: {exc.strerror or exc}", path) from exc
         with self._lock:  # writes come from a thread pool
             self.written += 1
+            self.clamped += clamped
         return path
