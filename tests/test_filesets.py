@@ -24,7 +24,7 @@ def write_frames(folder, names, shape=(6, 7)):
 
 
 def frame_values(reader):
-    return [float(v) for v in reader.read(0, reader.num_frames)[:, 0, 0]]
+    return [float(v) for v in reader.read_counts(0, reader.num_frames)[:, 0, 0]]  # input units
 
 
 def test_natural_order_for_globs_and_directories(tmp_path):

@@ -252,7 +252,7 @@ def test_diverging_correction_stops_before_writing_nonfinite_frames(tmp_path, de
     for name in ("s0", "s1"):
         written = sorted(os.listdir(out / name)) if (out / name).exists() else []
         assert "parameters.exr" not in written
-        for f in written:
+        for f in (f for f in written if f.startswith("frame_")):  # run.json sits beside them
             assert int(f[6:12]) < first_unwritten and np.isfinite(read_exr(str(out / name / f))[0]).all()
 
 
