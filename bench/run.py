@@ -33,7 +33,7 @@ wp.config.log_level = wp.LOG_WARNING
 from nuc_warp.estimator import to_device_frames  # noqa: E402
 from nuc_warp.lms import LMSEstimator  # noqa: E402
 from nuc_warp.model import CorrelationAccumulator  # noqa: E402
-from nuc_warp.reference import lms_step_fast, rls_step  # noqa: E402
+from nuc_warp.reference import lms_step_fast, mean_constraint, rls_step  # noqa: E402
 from nuc_warp.rls import RLSEstimator, filter_taps  # noqa: E402
 from nuc_warp.statistical import StatisticalEstimator  # noqa: E402
 
@@ -307,8 +307,31 @@ class FitCase(Case):
         return phi, ev, np.abs(ev).max(axis=1), np.linalg.det(phi), q[:, 0, 1] / q[:, 1, 1]
 
 
+class ConstraintCase(Case):
+    """The LMS/RLS mean constraint (kernels/constraint.py), one application:
+    reads g, o; reads and writes g, o (24 bytes/pixel). LMS and RLS apply it
+    every CONSTRAINT_EVERY frames: its cost per frame is this over that."""
+
+    name = "constraint"
+    bytes_per_pixel = 24
+
+    def __init__(self, device, batch, height, width, rng):
+        super().__init__(device, batch, height, width, rng)
+        self.g = rng.uniform(0.9, 1.1, self.shape).astype(np.float32)
+        self.o = rng.uniform(-0.1, 0.1, self.shape).astype(np.float32)
+        self.est = LMSEstimator(batch, height, width, self.device)
+        self.est.gain.assign(self.g.ravel())
+        self.est.offset.assign(self.o.ravel())
+
+    def warp_step(self):
+        self.est.apply_constraint()
+
+    def numpy_step(self):
+        mean_constraint(self.g, self.o)
+
+
 CASES = {c.name: c for c in (LMSCase, LMSQuadsCase, LMSOnePixelCase, RLSCase, RLSRowsCase, BlockStatsCase,
-                             BlockStatsPixelsCase, CorrelationCase, FitCase)}
+                             BlockStatsPixelsCase, CorrelationCase, FitCase, ConstraintCase)}
 
 
 def end_to_end(device: str, sequences: int, frames: int, height: int, width: int, writer_threads=None) -> dict:

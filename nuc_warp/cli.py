@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimator (default: lms)")
     c.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
     c.add_argument("--window", type=int, help="LMS window (default 3) or RLS low-pass filter size (default 5), odd")
+    c.add_argument("--constraint", choices=["mean", "none"], default="mean",
+                   help="LMS/RLS: keep the mean gain at 1 and the mean offset at 0 per image (default mean; "
+                        "none: the plain method, which drifts toward a flat image on long runs)")
     lms = c.add_argument_group("LMS")
     lms.add_argument("--lr", type=float, default=0.05, help="step eta for normalised frames (default 0.05)")
     lms.add_argument("--neighbourhood", choices=["box", "cross"], default="box",
@@ -130,10 +133,10 @@ def method_parameters(args) -> dict:
     """The chosen estimator's keyword parameters from the parsed options."""
     if args.method == "lms":
         return {"step": args.lr, "window": args.window or 3, "neighbourhood": args.neighbourhood,
-                "adaptive": args.adaptive}
+                "adaptive": args.adaptive, "constraint": args.constraint}
     if args.method == "rls":
         return {"forgetting": args.forgetting, "delta": args.delta, "window": args.window or 5,
-                "filter": args.filter, "sigma": args.sigma}
+                "filter": args.filter, "sigma": args.sigma, "constraint": args.constraint}
     noise_var = args.noise_var
     if args.noise_var_from:
         from .statistical import temporal_noise_variance

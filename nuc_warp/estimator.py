@@ -16,7 +16,19 @@ import numpy as np
 import warp as wp
 
 from .errors import InputError
+from .kernels import constraint as constraint_kernels
 from .kernels import parameters as parameter_kernels
+
+CONSTRAINTS = ("mean", "none")
+# variants of the mean constraint: "image" (one CPU thread per image, C++
+# loops; the CPU default) and "tiles" (block reductions; the CUDA default,
+# also correct on the CPU, where Warp runs one thread per block)
+CONSTRAINT_KERNELS = ("image", "tiles")
+# Frames between two applications of the mean constraint, counted on the
+# absolute frame index (``frames_seen``) so that results do not depend on the
+# chunk size. The drift it stops takes thousands of frames; every 8 frames
+# keeps its cost a fraction of a step's (bench/longrun.py, bench/run.py).
+CONSTRAINT_EVERY = 8
 
 
 class Estimator:
@@ -37,6 +49,7 @@ class Estimator:
     """
 
     method = "base"
+    constraint = "none"  # LMS and RLS: "mean" (``set_constraint``)
     # Per-pixel state (names of wp.array attributes) and host scalars that
     # ``state_dict``/``load_state_dict`` save and restore (checkpoints):
     # subclasses extend both tuples with everything their step reads.
@@ -71,6 +84,10 @@ class Estimator:
     def process(self, frames: wp.array, corrected: wp.array | None = None) -> wp.array:
         """Correct a chunk: frames float32 (n*B*H*W,) on the estimator's device.
 
+        With the mean constraint on (``constraint == "mean"``), it runs after
+        every frame whose index ``frames_seen`` reaches a multiple of
+        CONSTRAINT_EVERY, on the device (a CUDA graph of the chunk records it).
+
         Returns:
             corrected frames, float32 (n*B*H*W,), normalised units.
         """
@@ -80,6 +97,8 @@ class Estimator:
         for t in range(frames.shape[0] // self.num_pixels):
             self.step(frames, t * self.num_pixels, corrected)
             self.frames_seen += 1
+            if self.constraint == "mean" and self.frames_seen % CONSTRAINT_EVERY == 0:
+                self.apply_constraint()
             if self.sample_every and self.frames_seen % self.sample_every == 0:
                 self._notify()
         return corrected
@@ -94,6 +113,52 @@ class Estimator:
         """Whether ``process`` of ``num_frames`` frames may be captured once as
         a CUDA graph and replayed on later chunks (no host logic per frame)."""
         return False
+
+    def constraint_fits(self, num_frames: int) -> bool:
+        """Whether chunks of ``num_frames`` from here on see the mean
+        constraint at the same places of every chunk (a graph of one replays
+        the others): always without the constraint, else when the chunk and
+        the frame index are multiples of CONSTRAINT_EVERY."""
+        return self.constraint != "mean" or (num_frames % CONSTRAINT_EVERY == 0
+                                             and self.frames_seen % CONSTRAINT_EVERY == 0)
+
+    def set_constraint(self, constraint: str) -> None:
+        """Choose the long-run constraint of the correction (LMS, RLS):
+
+        - ``mean``: per image of the batch keep mean(g) = 1 and mean(o) = 0
+          (g <- g + 1 - mean(g), o <- o - mean(o), kernels/constraint.py)
+          every CONSTRAINT_EVERY frames. LMS and RLS admit the trivial
+          solution g -> 0, o -> local mean (the error vanishes on a flat
+          image) and drift toward it; the shift is uniform over the image,
+          so it stops that drift without touching the pixel-to-pixel
+          correction (kernels/constraint.py says why a shift, not g/mean(g)).
+        - ``none``: the plain method.
+        """
+        if constraint not in CONSTRAINTS:
+            raise InputError(f"constraint must be one of {CONSTRAINTS}, got '{constraint}'")
+        self.constraint = constraint
+        # the variant (kernels/constraint.py): tests and bench/ set it to compare them
+        self.constraint_kernel = "image" if self.device.is_cpu else "tiles"
+        self._partial_gain = wp.empty(self.batch * constraint_kernels.TILES, dtype=wp.float64, device=self.device)
+        self._partial_offset = wp.empty_like(self._partial_gain)
+
+    def apply_constraint(self) -> None:
+        """Shift g and o now (the ``mean`` constraint; see ``set_constraint``)
+        with the variant ``constraint_kernel`` (CONSTRAINT_KERNELS)."""
+        n = self.height * self.width
+        if self.constraint_kernel == "image":
+            wp.launch(constraint_kernels.constrain_mean_image, self.batch, inputs=[n],
+                      outputs=[self.gain, self.offset], device=self.device)
+        elif self.constraint_kernel == "tiles":
+            grid = (self.batch, constraint_kernels.TILES)
+            wp.launch_tiled(constraint_kernels.sum_gain_offset_tiles, dim=grid, inputs=[n, self.gain, self.offset],
+                            outputs=[self._partial_gain, self._partial_offset],
+                            block_dim=constraint_kernels.BLOCK_DIM, device=self.device)
+            wp.launch_tiled(constraint_kernels.constrain_mean_tiles, dim=grid,
+                            inputs=[n, self._partial_gain, self._partial_offset], outputs=[self.gain, self.offset],
+                            block_dim=constraint_kernels.BLOCK_DIM, device=self.device)
+        else:
+            raise InputError(f"constraint kernel must be one of {CONSTRAINT_KERNELS}, got '{self.constraint_kernel}'")
 
     def finish(self) -> None:
         """End of the sequence (the statistical method uses a partial block)."""

@@ -24,6 +24,9 @@ class LMSEstimator(Estimator):
             (row and column through the centre, centre excluded; k = 3 is the
             4-neighbour mean).
         adaptive: use ``eta / (1 + var)``, var the raw frame's local variance.
+        constraint: ``mean`` (default: keep mean(g) = 1, mean(o) = 0 per image,
+            which stops the drift toward g -> 0) or ``none`` (the plain
+            method); see ``Estimator.set_constraint``.
 
     Attributes:
         gain, offset: g, o after the last step, wp.array float32 (B*H*W,).
@@ -35,8 +38,10 @@ class LMSEstimator(Estimator):
     method = "lms"
 
     def __init__(self, batch, height, width, device=None, *, step: float = 0.05, window: int = 3,
-                 neighbourhood: str = "box", adaptive: bool = False, sample_every: int = 0):
+                 neighbourhood: str = "box", adaptive: bool = False, constraint: str = "mean",
+                 sample_every: int = 0):
         super().__init__(batch, height, width, device, sample_every)
+        self.set_constraint(constraint)
         if not (step > 0 and step < 2):
             raise InputError(f"LMS step must be in (0, 2), got {step}")
         if window < 3 or window % 2 == 0:
@@ -61,11 +66,12 @@ class LMSEstimator(Estimator):
     @property
     def parameters(self) -> dict:
         return {"step": self.step_size, "window": self.window, "neighbourhood": self.neighbourhood,
-                "adaptive": self.adaptive}
+                "adaptive": self.adaptive, "constraint": self.constraint}
 
     def graph_safe(self, num_frames):
         # an even number of ping-pong swaps leaves the state where it started
-        return not self.observers and not self.sample_every and num_frames % 2 == 0
+        return (not self.observers and not self.sample_every and num_frames % 2 == 0
+                and self.constraint_fits(num_frames))
 
     def step(self, frames, frame_offset, corrected):
         cross = int(self.neighbourhood == "cross")

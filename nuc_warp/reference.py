@@ -117,3 +117,15 @@ def block_estimate(frames, t_min, t_max, noise_var=0.0):
     var = f.var(axis=0, ddof=1)
     a = np.sqrt(12.0 * np.maximum(var - noise_var, 0.0)) / (t_max - t_min)
     return a, mean - a * 0.5 * (t_min + t_max), var > noise_var
+
+
+def mean_constraint(gain, offset):
+    """The mean constraint (kernels/constraint.py) of (B, H, W) float32 g, o:
+    per image g + (1 - m) and o - c with m, c the float64 means of g and o.
+    Returns (g', o')."""
+    g = np.array(gain, dtype=np.float32)
+    o = np.array(offset, dtype=np.float32)
+    for n in range(g.shape[0]):
+        g[n] += np.float32(1.0 - g[n].astype(np.float64).mean())
+        o[n] -= np.float32(o[n].astype(np.float64).mean())
+    return g, o

@@ -40,6 +40,9 @@ class RLSEstimator(Estimator):
         filter: ``box`` or ``gaussian``; ``sigma`` the Gaussian's std, pixels.
         p_bounds: (min, max) of P's diagonal (the guard in kernels/rls.py);
             default (1e-9, max(1e4, 10*delta)).
+        constraint: ``mean`` (default: keep mean(g) = 1, mean(o) = 0 per image,
+            which stops the collapse toward g -> 0) or ``none`` (the plain
+            method); see ``Estimator.set_constraint``.
 
     Attributes:
         gain, offset: g, o, wp.array float32 (B*H*W,).
@@ -54,8 +57,9 @@ class RLSEstimator(Estimator):
 
     def __init__(self, batch, height, width, device=None, *, forgetting: float = 0.995, delta: float = 1.0,
                  window: int = 5, filter: str = "box", sigma: float | None = None, p_bounds=None,
-                 sample_every: int = 0):
+                 constraint: str = "mean", sample_every: int = 0):
         super().__init__(batch, height, width, device, sample_every)
+        self.set_constraint(constraint)
         if not 0 < forgetting <= 1:
             raise InputError(f"forgetting factor must be in (0, 1], got {forgetting}")
         if not delta > 0:
@@ -83,10 +87,10 @@ class RLSEstimator(Estimator):
     @property
     def parameters(self) -> dict:
         return {"forgetting": self.forgetting, "delta": self.delta, "window": self.window, "filter": self.filter,
-                "sigma": self.sigma}
+                "sigma": self.sigma, "constraint": self.constraint}
 
     def graph_safe(self, num_frames):
-        if self.observers or self.sample_every:
+        if self.observers or self.sample_every or not self.constraint_fits(num_frames):
             return False
         # "strips" ping-pongs g and o: an even number of swaps ends where it started
         return self.kernel != "strips" or num_frames % 2 == 0

@@ -176,3 +176,68 @@ def add_fixed_pattern(counts: np.ndarray, bits: int, *, gain_spread: float = 0.0
     y = a * (counts.astype(np.float64) / full_scale) + b
     out = np.clip(np.rint(y * full_scale), 0, full_scale).astype(np.uint16)
     return out, a.astype(np.float32), b.astype(np.float32)
+
+
+class PannedSequence:
+    """A long panned-texture sequence with fixed FPN, generated chunk by chunk.
+
+    The same scene as ``simulate_sequence(scene="texture")`` (a periodic
+    texture of 2H x 2W panned at ``velocity`` pixels/frame with ``jitter``)
+    and one fixed detector (a, b), for runs too long to hold in memory (long-run
+    tests of LMS/RLS). Every frame depends on its index only, not on how the
+    sequence is cut into chunks: the jitter is drawn once for all frames and
+    the read noise per group of ``NOISE_FRAMES`` frames from its own seed.
+
+    Attributes:
+        gain, offset: true a and b, float32 (H, W), b in normalised units.
+        full_scale: counts per normalised unit (2**bits - 1, or 1.0).
+    """
+
+    NOISE_FRAMES = 64
+
+    def __init__(self, num_frames: int, height: int, width: int, *, gain_spread: float = 0.05,
+                 offset_spread: float = 0.05, mean=(1.0, 0.05), read_noise: float = 0.001, bits: int | None = 14,
+                 scene_range=(0.2, 0.7), velocity=(0.7, 1.0), jitter: float = 0.5, smoothness: float = 3.0,
+                 seed: int = 0):
+        if num_frames < 1 or height < 2 or width < 2:
+            raise InputError(f"bad sequence shape ({num_frames}, {height}, {width})")
+        rng = np.random.default_rng(seed)
+        self.num_frames, self.height, self.width = num_frames, height, width
+        self.texture = texture(2 * height, 2 * width, rng, smoothness).astype(np.float64)
+        self.gain = rng.normal(mean[0], gain_spread, (height, width)).astype(np.float32)
+        self.offset = rng.normal(mean[1], offset_spread, (height, width)).astype(np.float32)
+        t = np.arange(num_frames)
+        self._dy = np.rint(velocity[0] * t + rng.uniform(-jitter, jitter, num_frames)).astype(np.int64)
+        self._dx = np.rint(velocity[1] * t + rng.uniform(-jitter, jitter, num_frames)).astype(np.int64)
+        self.scene_range, self.read_noise, self.bits, self.seed = scene_range, read_noise, bits, seed
+        self.full_scale = float(2**bits - 1) if bits is not None else 1.0
+
+    def scene(self, start: int, stop: int) -> np.ndarray:
+        """True irradiance of frames [start, stop), float32 (n, H, W)."""
+        th, tw = self.texture.shape
+        rows = (np.arange(self.height)[None, :] + self._dy[start:stop, None]) % th
+        cols = (np.arange(self.width)[None, :] + self._dx[start:stop, None]) % tw
+        tmin, tmax = self.scene_range
+        return (tmin + (tmax - tmin) * self.texture[rows[:, :, None], cols[:, None, :]]).astype(np.float32)
+
+    def frames(self, start: int, stop: int) -> np.ndarray:
+        """Raw frames [start, stop) in normalised units (quantised to ``bits``),
+        float32 (n, H, W)."""
+        y = self._raw(start, stop)
+        if self.bits is not None:
+            y = np.clip(np.rint(y * self.full_scale), 0, self.full_scale) / self.full_scale
+        return y.astype(np.float32)
+
+    def counts(self, start: int, stop: int) -> np.ndarray:
+        """Raw frames [start, stop) as ``bits``-bit counts, uint16 (n, H, W)."""
+        if self.bits is None:
+            raise InputError("a sequence simulated with bits=None has no counts")
+        return np.clip(np.rint(self._raw(start, stop) * self.full_scale), 0, self.full_scale).astype(np.uint16)
+
+    def _raw(self, start, stop):
+        y = self.gain * self.scene(start, stop).astype(np.float64) + self.offset
+        k = self.NOISE_FRAMES
+        noise = np.concatenate([np.random.default_rng((self.seed, g)).normal(0.0, self.read_noise,
+                                                                             (k, self.height, self.width))
+                                for g in range(start // k, -(-stop // k))])
+        return y + noise[start - (start // k) * k:][: stop - start]

@@ -11,10 +11,11 @@ wp.config.log_level = wp.LOG_WARNING
 wp.init()
 
 import nuc_warp  # noqa: E402  (mounts nuc_warp.kernels when run from a checkout)
-from nuc_warp.kernels import block_stats, correlation, filters, lms, mat22, parameters, prediction, rls, roughness  # noqa: E402,E501
+from nuc_warp.kernels import (block_stats, constraint, correlation, filters, lms, mat22, parameters,  # noqa: E402
+                              prediction, rls, roughness)
 
 DEVICES = ["cpu"] + [f"cuda:{i}" for i in range(wp.get_cuda_device_count())]
-KERNEL_MODULES = [block_stats, correlation, filters, lms, mat22, parameters, prediction, rls, roughness]
+KERNEL_MODULES = [block_stats, constraint, correlation, filters, lms, mat22, parameters, prediction, rls, roughness]
 SHARED_DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
 
 

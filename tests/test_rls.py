@@ -38,7 +38,8 @@ def check_against_reference(device, rng, kernel, window, kind, shape, rows_per_t
     b, h, w = shape
     n = 40
     frames = rng.uniform(0.1, 0.9, (n, b, h, w)).astype(np.float32)
-    est = RLSEstimator(b, h, w, device, forgetting=0.98, delta=2.0, window=window, filter=kind)
+    # the step kernels alone (test_constraint.py holds the constrained estimator to NumPy)
+    est = RLSEstimator(b, h, w, device, forgetting=0.98, delta=2.0, window=window, filter=kind, constraint="none")
     est.kernel, est.rows_per_thread = kernel, rows_per_thread
     device_frames = to_device_frames(frames, device)
     if kernel == "strips":  # the kernel must not fall back to "rows"
