@@ -9,7 +9,8 @@ chunk on the device (default cpu), and reports at a few frames: the mean
 detector gain a = 1/g and the mean g over the array, the PSNR of the
 corrected frame against the true scene (after the best affine fit,
 ``metrics.psnr``) and the output contrast std(x)/std(T) relative to its value
-at frame 1000; PSNR and contrast are means over ``WINDOW`` frames from there.
+at frame 1000; PSNR and contrast are means over every EVERY-th of ``WINDOW``
+frames from there (the scene's content, hence one frame's PSNR, varies a lot).
 """
 
 from __future__ import annotations
@@ -36,13 +37,14 @@ from nuc_warp.rls import RLSEstimator  # noqa: E402
 from nuc_warp.simulate import PannedSequence  # noqa: E402
 
 ESTIMATORS = {"lms": LMSEstimator, "rls": RLSEstimator}
-WINDOW = 8  # frames averaged per PSNR / contrast figure
+WINDOW = 256  # frames per PSNR / contrast figure
+EVERY = 4  # of which every EVERY-th is measured
 CHUNK = 1000
 
 
 def marks(num_frames: int) -> list:
     """Frames at which the run is measured: 1000, then about every decade, and the end."""
-    out = [m for m in (1000, 2000, 5000, 10000, 20000, 50000, 100000, 200000) if m + WINDOW <= num_frames]
+    out = [m for m in (1000, 2000, 5000, 10000, 20000, 50000, 100000, 200000) if m + WINDOW < num_frames]
     return sorted(set(out + [num_frames - WINDOW]))
 
 
@@ -58,10 +60,11 @@ def long_run(method: str, num_frames: int, height: int, width: int, device="cpu"
     for start in range(0, num_frames, CHUNK):
         stop = min(start + CHUNK, num_frames)
         out = est.process(to_device_frames(seq.frames(start, stop), est.device)).numpy().reshape(-1, height, width)
-        for m in (m for m in at if start <= m < stop):
-            # the window may reach past this chunk only at the very end, where marks stop short of it
-            x = out[m - start: m - start + WINDOW]
-            truth = seq.scene(m, m + len(x))
+        kept = out if start == 0 else np.concatenate([kept[-WINDOW:], out])  # a window may span two chunks
+        first = stop - len(kept)  # frame index of kept[0]
+        for m in (m for m in at if start < m + WINDOW <= stop):  # windows that end in this chunk
+            x = kept[m - first: m - first + WINDOW: EVERY]
+            truth = seq.scene(m, m + WINDOW)[::EVERY]
             g = est.gain.numpy().astype(np.float64)
             rows.append({"frame": m, "mean_g": float(g.mean()), "mean_a": float((1.0 / g).mean()),
                          "psnr": float(np.mean([psnr(xi, ti) for xi, ti in zip(x, truth)])),

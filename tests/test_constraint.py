@@ -109,8 +109,9 @@ def figures(corrected, scene):
 
 
 def long_run(method, num_frames, device, constraint="mean", chunk=10_000):
-    """(PSNR, contrast, mean g) over WINDOW frames from frame 1000 and over the
-    last WINDOW frames of the first ``num_frames`` of ``panned()``."""
+    """(PSNR, contrast, mean detector gain a = 1/g) over WINDOW frames from
+    frame 1000 and over the last WINDOW frames of the first ``num_frames`` of
+    ``panned()`` (mean(g) itself is what the constraint pins: no test)."""
     seq, frames = panned()
     height, width = LONG[1:]
     est = ESTIMATORS[method](1, height, width, device, constraint=constraint)
@@ -120,7 +121,7 @@ def long_run(method, num_frames, device, constraint="mean", chunk=10_000):
         out = est.process(to_device_frames(frames[start:stop], device)).numpy().reshape(-1, height, width)
         for m in (m for m in at if start <= m < stop):
             marks[m] = (*figures(out[m - start: m - start + WINDOW: EVERY], seq.scene(m, m + WINDOW)[::EVERY]),
-                        est.gain.numpy().astype(np.float64).mean())
+                        (1.0 / est.gain.numpy().astype(np.float64)).mean())
     return marks[at[0]], marks[at[1]]
 
 
@@ -139,7 +140,7 @@ def test_long_run_keeps_gain_contrast_and_psnr(device, method):
 def test_plain_method_drifts(device, method):
     """Without the constraint the same run drifts toward g -> 0."""
     (psnr0, contrast0, gain0), (psnr1, contrast1, gain1) = long_run(method, 20_000, device, constraint="none")
-    assert gain1 / gain0 < 0.9
+    assert gain1 / gain0 > 1.1  # a = 1/g grows as g -> 0
     assert contrast1 / contrast0 < 0.8
     if method == "rls":
         assert psnr1 < psnr0 - 6.0
