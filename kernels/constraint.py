@@ -11,9 +11,10 @@ Why a shift and not the rescaling g/m, (o - c)/m: both updates are linear in
 (g, o) (RLS's P does not depend on them), so a rescaling commutes with them:
 it only rescales the plain method's trajectory, holds mean(g) but not the
 shape, and on RLS the contrast still ran away (x2454 after 20 000 frames,
-bench/longrun.py). The shift is not homogeneous: applied every few frames it
-hands back the small uniform gain lost since (a term (1 - m)*y, with 1 - m
-about 1e-4), which the method then balances, so gain and contrast stay put.
+bench/longrun.py). The shift is not homogeneous: applied every few frames
+(estimator.CONSTRAINT_EVERY) it hands back the uniform gain lost since, a
+small term (1 - m)*y, which the method then balances, so gain and contrast
+stay put.
 
 Arrays: gain, offset float32 (B*N,), image n at [n*N, (n+1)*N). Means are
 float64 sums. Two variants, the same result to float32 rounding of the sums:
@@ -24,10 +25,10 @@ float64 sums. Two variants, the same result to float32 rounding of the sums:
   correct on the CPU, where a block is one thread: ``wp.block_dim()``), both
   on a (B, TILES) grid of BLOCK_DIM-thread blocks (``launch_tiled``): block j
   of image n owns pixels [j*span, (j+1)*span), span = ceil(N / TILES), its
-  threads stride through them; pass 1
-  writes its float64 partial sums (a block reduction in a fixed order, so the
-  result is deterministic), pass 2 sums the TILES partials of its image the
-  same way and shifts its span. No atomics, no host round trip.
+  threads stride through them; pass 1 writes its float64 partial sums (a block
+  reduction in a fixed order, so the result is deterministic), pass 2 sums the
+  TILES partials of its image the same way and shifts its span. No atomics,
+  no host round trip; both launches are captured in a chunk's CUDA graph.
 """
 
 import warp as wp
