@@ -74,6 +74,9 @@ class LMSEstimator(Estimator):
             o change only on frames where its raw value differs by more than
             ``gate`` from its value at its last update (the first frame is the
             first reference); 0 (default) updates every frame.
+        constraint: ``mean`` (default: keep mean(g) = 1, mean(o) = 0 per image,
+            which stops the drift toward g -> 0) or ``none`` (the plain
+            method); see ``Estimator.set_constraint``.
 
     Attributes:
         gain, offset: g, o after the last step, wp.array float32 (B*H*W,).
@@ -89,8 +92,9 @@ class LMSEstimator(Estimator):
 
     def __init__(self, batch, height, width, device=None, *, step: float = 0.05, window: int = 3,
                  neighbourhood: str = "box", adaptive: bool = False, adaptive_scale: float | None = None,
-                 gate: float = 0.0, sample_every: int = 0):
+                 gate: float = 0.0, constraint: str = "mean", sample_every: int = 0):
         super().__init__(batch, height, width, device, sample_every)
+        self.set_constraint(constraint)
         if window < 3 or window % 2 == 0:
             raise InputError(f"LMS window must be an odd size >= 3, got {window}")
         if neighbourhood not in NEIGHBOURHOODS:
@@ -129,7 +133,7 @@ class LMSEstimator(Estimator):
     @property
     def parameters(self) -> dict:
         params = {"step": self.step_size, "window": self.window, "neighbourhood": self.neighbourhood,
-                  "adaptive": self.adaptive}
+                  "adaptive": self.adaptive, "constraint": self.constraint}
         if self.adaptive:
             params["adaptive_scale"] = self.adaptive_scale  # None until the first frame
         if self.gate:
@@ -142,7 +146,8 @@ class LMSEstimator(Estimator):
         # last_update and the adaptive step's reference from the host, so
         # that chunk runs eagerly
         first = (self.gate and self.frames_seen == 0) or (self.adaptive and self.adaptive_scale is None)
-        return not self.observers and not self.sample_every and num_frames % 2 == 0 and not first
+        return (not self.observers and not self.sample_every and num_frames % 2 == 0 and not first
+                and self.constraint_fits(num_frames))
 
     def step_kernel(self, frame_offset, frames, corrected) -> str:
         """The variant that runs this step: ``kernel``, or the one that can."""

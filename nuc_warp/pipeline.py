@@ -30,6 +30,7 @@ import numpy as np
 import warp as wp
 
 from .errors import InputError
+from .estimator import CONSTRAINT_EVERY
 from .kernels import parameters as parameter_kernels
 from .metrics import SUMS_PER_ROW, launch_roughness, nonfinite_from_sums, roughness_from_sums
 
@@ -72,8 +73,12 @@ _STOP = object()
 def chunk_length(chunk_frames: int, image_values: int) -> int:
     """Frames per chunk: ``chunk_frames``, capped so that a buffer of a whole
     batch stays under BUFFER_BYTES (pinned memory is slow to allocate), and
-    even where possible (LMS graphs need an even number of ping-pong swaps)."""
+    rounded down to a multiple of CONSTRAINT_EVERY where possible (a chunk's
+    CUDA graph then replays the long-run constraint at the same frames), else
+    to an even number (LMS graphs need an even number of ping-pong swaps)."""
     n = max(1, min(chunk_frames, BUFFER_BYTES // (4 * image_values)))
+    if n >= CONSTRAINT_EVERY:
+        return n - n % CONSTRAINT_EVERY
     return n - 1 if n > 1 and n % 2 else n
 
 

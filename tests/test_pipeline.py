@@ -124,3 +124,13 @@ def test_counts_normalised_on_the_device(device, rng, dtype):
               device=device)
     expected = counts.reshape(3, 2, 35).astype(np.float32) * inv[None, :, None]
     np.testing.assert_array_equal(out.numpy().reshape(3, 2, 35), expected)
+
+
+def test_chunk_length_keeps_the_constraint_schedule_graph_safe():
+    from nuc_warp.estimator import CONSTRAINT_EVERY
+    from nuc_warp.pipeline import BUFFER_BYTES, chunk_length
+
+    assert chunk_length(32, 100) == 32 and chunk_length(10, 100) == 8 and chunk_length(7, 100) == 6
+    assert chunk_length(1, 100) == 1 and chunk_length(3, 100) == 2
+    capped = chunk_length(1000, BUFFER_BYTES // (4 * 27))  # the buffer cap leaves 27 frames
+    assert capped == 24 and capped % CONSTRAINT_EVERY == 0
