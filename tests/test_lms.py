@@ -305,11 +305,12 @@ def test_first_frame_seeds_the_gate_and_the_adaptive_reference_eagerly(device, r
     deviation from the host, so the first chunk is never a CUDA graph; then
     (an even chunk) it may be."""
     frames = rng.uniform(0.2, 0.8, (4, 1, 8, 12)).astype(np.float32)
-    for params in ({"gate": 0.05}, {"adaptive": True}):
-        est = LMSEstimator(1, 8, 12, device, **params)
+    for params in ({"gate": 0.05}, {"adaptive": True}):  # without the constraint's 8-frame schedule
+        est = LMSEstimator(1, 8, 12, device, constraint="none", **params)
         assert not est.graph_safe(4)
         est.process(to_device_frames(frames[:1], device))
         assert est.graph_safe(4) and not est.graph_safe(3)
     assert est.adaptive_scale == pytest.approx(np.sqrt(np.median(local_variance(frames[0].astype(np.float64)))))
-    assert LMSEstimator(1, 8, 12, device, adaptive=True, adaptive_scale=0.1).graph_safe(4)
+    assert LMSEstimator(1, 8, 12, device, adaptive=True, adaptive_scale=0.1, constraint="none").graph_safe(4)
+    assert LMSEstimator(1, 8, 12, device, adaptive=True, adaptive_scale=0.1).graph_safe(8)
     assert "last_update" not in LMSEstimator(1, 8, 12, device).state_dict()
