@@ -43,7 +43,8 @@ class Estimator:
 
     Attributes:
         gain, offset: correction g, o; wp.array float32 (B*H*W,).
-        frames_seen: frames processed so far (per sequence).
+        frames_seen: frames processed so far (per sequence); ``process`` and
+            ``replayed`` advance it.
         observers: callables ``f(sample_index, a, b)`` with a, b wp.array float32
             (B*H*W,) on the device, valid only during the call.
     """
@@ -106,13 +107,36 @@ class Estimator:
     @property
     def lookahead(self) -> int:
         """Frames the driver must feed to ``accumulate`` before correcting them
-        with ``correct`` (0: ``process`` corrects causally, frame by frame)."""
+        with ``correct`` (0: a causal estimator, no first pass)."""
         return 0
+
+    def accumulate(self, frames: wp.array) -> None:
+        """The first of a non-causal estimator's two passes (``lookahead`` >
+        0): add a chunk to the estimate without correcting it; ``correct``
+        then corrects the same frames. A causal estimator learns as it
+        corrects and has no first pass: raises ValueError."""
+        raise ValueError(f"the {self.method} estimator is causal (lookahead 0): it has no first pass; "
+                         f"call correct")
+
+    def correct(self, frames: wp.array, corrected: wp.array | None = None) -> wp.array:
+        """Correct a chunk for output (what the pipeline calls for every chunk
+        it writes): ``process`` for a causal estimator; with a lookahead, the
+        second pass, after ``accumulate`` of the same frames."""
+        return self.process(frames, corrected)
 
     def graph_safe(self, num_frames: int) -> bool:
         """Whether ``process`` of ``num_frames`` frames may be captured once as
-        a CUDA graph and replayed on later chunks (no host logic per frame)."""
+        a CUDA graph and replayed on later chunks: no host logic per frame,
+        and nothing on the host changes but what ``replayed`` advances."""
         return False
+
+    def replayed(self, num_frames: int) -> None:
+        """Advance the host-side counters as ``process`` of ``num_frames``
+        frames does, for a CUDA graph replay that has just done its device
+        work (a graph of ``process`` captured while ``graph_safe(num_frames)``;
+        the constraint's schedule follows ``frames_seen``). A subclass whose
+        graph-safe ``process`` advances more on the host extends this."""
+        self.frames_seen += num_frames
 
     def constraint_fits(self, num_frames: int) -> bool:
         """Whether chunks of ``num_frames`` from here on see the mean

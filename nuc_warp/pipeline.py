@@ -15,9 +15,11 @@ is O(depth * chunk) whatever the sequence length and a slow stage holds the
 others back. The writer pool encodes EXR frames in parallel (OpenImageIO
 releases the GIL). An error in any stage stops the run: the reader stops,
 queued writes are cancelled, the error is raised; every file already written
-is complete (each is renamed into place). On the CPU the same code runs as a
-simple loop with the staging and output rings as the estimator's own buffers
-(no copies, streams or graphs).
+is complete (each is renamed into place). On the CPU a simple loop runs
+instead, with the staging and output rings as the estimator's own buffers (no
+copies, streams or graphs). Both halves (``_CpuPipeline``, ``_CudaPipeline``)
+share the reader thread, the delivery to the writers and the checkpoints
+(``_Pipeline``).
 """
 
 from __future__ import annotations
@@ -113,225 +115,338 @@ def run_chunks(readers: list, estimator, chunk_frames: int, on_chunk, *, depth: 
             once every frame before ``stop`` has been written (its futures
             are done; later chunks' writes are not waited for).
     """
-    num_frames, height, width = readers[0].shape
-    batch = len(readers)
-    n_pix = batch * height * width
-    dev = estimator.device
-    cuda = dev.is_cuda
-    chunk_frames = chunk_length(chunk_frames, n_pix)
-    jobs = plan_jobs(num_frames, chunk_frames, estimator.lookahead, start)
-    size = chunk_frames * n_pix
-    scales = np.ones(batch, np.float32) if scales is None else np.asarray(scales, dtype=np.float32)
-    scale_dev = wp.array(scales, dtype=wp.float32, device=dev)
-    rescale = bool((scales != 1.0).any())
+    args = (readers, estimator, chunk_frames, on_chunk, depth, scales, start, checkpoint)
+    pipeline = _CudaPipeline(*args, use_graphs=use_graphs) if estimator.device.is_cuda else _CpuPipeline(*args)
+    pipeline.run()
 
-    def host_buffer(dtype=wp.float32):
-        return wp.empty(size, dtype=dtype, device="cpu", pinned=cuda)
 
-    # On CUDA, integer counts of one dtype travel as they are and are
-    # normalised on the device: the reader thread only copies, and the
-    # host-to-device copy moves 2 (or 1) bytes per pixel instead of 4.
-    dtypes = {r.dtype for r in readers}
-    raw = RAW_STAGING.get(dtypes.pop()) if cuda and len(dtypes) == 1 else None
-    free_in = queue.Queue()
-    for _ in range(depth + 1):
-        free_in.put(host_buffer(raw or wp.float32))
-    ready = queue.Queue(maxsize=depth)
-    stop = threading.Event()
+class _Pipeline:
+    """What the CPU loop and the CUDA stream pipeline share: the plan, the
+    reader thread, the ring of host slots on their way to the writers,
+    delivery in order, the NaN/Inf stop and checkpoints.
 
-    def put(item):
-        while not stop.is_set():
+    A half implements the four methods below ``run``; ``accumulate`` and
+    ``correct`` take the k-th chunk of the run, read into the staging buffer
+    ``buf``, and return ``buf`` with ``reader.release``: ``correct`` through
+    ``deliver``, which hands the chunks to ``on_chunk`` in order.
+    """
+
+    def __init__(self, readers, estimator, chunk_frames, on_chunk, depth, scales, start, checkpoint, raw=None):
+        self.readers, self.estimator, self.on_chunk, self.checkpoint = readers, estimator, on_chunk, checkpoint
+        self.num_frames, self.height, self.width = readers[0].shape
+        self.batch = len(readers)
+        self.n_pix = self.batch * self.height * self.width
+        self.chunk_frames = chunk_length(chunk_frames, self.n_pix)
+        jobs = plan_jobs(self.num_frames, self.chunk_frames, estimator.lookahead, start)
+        self.scales = np.ones(self.batch, np.float32) if scales is None else np.asarray(scales, dtype=np.float32)
+        self.rescale = bool((self.scales != 1.0).any())
+        self.size = self.chunk_frames * self.n_pix
+        self.rows = self.chunk_frames * self.batch * self.height
+        pinned = estimator.device.is_cuda  # pinned host memory: asynchronous copies
+        staging = [wp.empty(self.size, dtype=raw or wp.float32, device="cpu", pinned=pinned) for _ in range(depth + 1)]
+        self.reader = _Reader(readers, jobs, staging, depth, self.frames_view, raw is not None)
+        self.out_ring = [_HostSlot(self.size, self.rows, estimator.device) for _ in range(depth + 1)]
+        self.saves = []  # (stop, state, futures of the writes of every frame before stop)
+
+    def run(self) -> None:
+        self.reader.start()
+        try:
+            k = 0  # chunks so far: they take the slots in turn
+            for job, buf in self.reader:
+                if job.kind == "finish":
+                    self.drain()
+                    self.estimator.finish()
+                    continue
+                if job.kind == "accumulate":
+                    self.drain()
+                    self.accumulate(job, buf, k)
+                else:
+                    self.correct(job, buf, k)
+                k += 1
+            self.drain()
+            for hs in self.out_ring:
+                _wait(hs.pending)  # checkpoints still pending are dropped: the run is done
+        except BaseException:
+            for hs in self.out_ring:
+                for f in hs.pending:
+                    f.cancel()
+            raise
+        finally:
+            self.reader.close()
+            self.close()
+
+    def accumulate(self, job: Job, buf: wp.array, k: int) -> None:
+        """The estimator's first pass over a chunk (``Estimator.accumulate``)."""
+        raise NotImplementedError
+
+    def correct(self, job: Job, buf: wp.array, k: int) -> None:
+        """Correct a chunk (``step``) and queue its delivery."""
+        raise NotImplementedError
+
+    def drain(self) -> None:
+        """Deliver every chunk queued so far; the device is then idle."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """After the run or an error: no copy targets a buffer of the run."""
+        raise NotImplementedError
+
+    def frames_view(self, array: wp.array, job: Job) -> np.ndarray:
+        """The job's frames in a host buffer, as NumPy (n, B, H, W)."""
+        n = job.stop - job.start
+        return array.numpy()[: n * self.n_pix].reshape(n, self.batch, self.height, self.width)
+
+    def step(self, frames: wp.array, corrected: wp.array, sums) -> None:
+        """Correct a chunk and sum the roughness of its raw and corrected
+        frames into ``sums.sums_raw``, ``sums.sums_corr`` (a CUDA graph
+        records these launches)."""
+        self.estimator.correct(frames, corrected)
+        launch_roughness(frames, self.height, self.width, sums.sums_raw)
+        launch_roughness(corrected, self.height, self.width, sums.sums_corr)
+
+    def checkpoint_due(self, job: Job) -> bool:
+        if self.checkpoint is None or job.stop >= self.num_frames:
+            return False
+        if self.estimator.lookahead and job.stop % self.estimator.lookahead:
+            return False  # the non-causal method resumes at block boundaries only
+        return self.checkpoint.due(job.stop)
+
+    def snapshot(self, job: Job):
+        """The estimator state after ``job`` when a checkpoint is due there
+        (called before the next chunk is queued), else None."""
+        return self.estimator.state_dict() if self.checkpoint_due(job) else None
+
+    def deliver(self, job: Job, buf: wp.array, hs: "_HostSlot", state) -> None:
+        """Hand a corrected chunk, on the host in ``hs``, to on_chunk (unless it
+        holds NaN/Inf), release its staging buffer, and save the checkpoints
+        whose frames are all written (``state``: this chunk's, or None)."""
+        self.reader.release(buf)
+        n = job.stop - job.start
+        count = SUMS_PER_ROW * n * self.batch * self.height
+        sums_corr = hs.sums_corr.numpy()[:count]
+        _check_finite(nonfinite_from_sums(sums_corr, self.height).reshape(n, self.batch), job.start, self.readers)
+        rough_raw = roughness_from_sums(hs.sums_raw.numpy()[:count], self.height).reshape(n, self.batch)
+        rough_corr = roughness_from_sums(sums_corr, self.height).reshape(n, self.batch)
+        hs.pending = list(self.on_chunk(job.start, self.frames_view(hs.out, job), rough_raw, rough_corr))
+        if state is not None:  # chunks are delivered in order: these are the writes of frames < job.stop
+            self.saves.append((job.stop, state, [f for slot in self.out_ring for f in slot.pending]))
+        while self.saves and all(f.done() for f in self.saves[0][2]):
+            stop, state, futures = self.saves.pop(0)
+            for f in futures:
+                f.result()  # a failed write is raised, and no checkpoint claims its frame
+            self.checkpoint.save(stop, state)
+
+
+class _CpuPipeline(_Pipeline):
+    """The CPU half: a plain loop, one chunk at a time. The estimator reads
+    the staging buffer and writes the corrected frames and roughness sums
+    straight into a host slot (no copies, streams or graphs)."""
+
+    def accumulate(self, job, buf, k):
+        self.estimator.accumulate(buf[: (job.stop - job.start) * self.n_pix])
+        self.reader.release(buf)
+
+    def correct(self, job, buf, k):
+        hs = self.out_ring[k % len(self.out_ring)]
+        count = (job.stop - job.start) * self.n_pix
+        _wait(hs.pending)  # the host slot's frames have been written
+        self.step(buf[:count], hs.out[:count], hs)
+        if self.rescale:
+            frames = self.frames_view(hs.out, job)
+            frames *= self.scales[None, :, None, None]
+        self.deliver(job, buf, hs, self.snapshot(job))
+
+    def drain(self):
+        pass  # nothing in flight: each chunk is delivered as soon as it is corrected
+
+    def close(self):
+        pass
+
+
+class _CudaPipeline(_Pipeline):
+    """The CUDA half: each chunk is uploaded on a copy stream, corrected on
+    the compute stream (replayed from a CUDA graph where the estimator allows)
+    and downloaded into a pinned host slot on a second copy stream; events
+    order the streams. Two chunks are in flight on the device, each in a
+    ``_DeviceSlot`` with its own buffers and graph, and the previous chunk is
+    delivered while the device works on the current one.
+
+    Integer counts of one dtype travel as they are and are normalised on the
+    device: the reader thread only copies, and the host-to-device copy moves
+    2 (or 1) bytes per pixel instead of 4.
+    """
+
+    def __init__(self, readers, *args, use_graphs):
+        dtypes = {r.dtype for r in readers}
+        raw = RAW_STAGING.get(dtypes.pop()) if len(dtypes) == 1 else None
+        super().__init__(readers, *args, raw=raw)
+        self.raw, self.use_graphs = raw, use_graphs
+        dev = self.device = self.estimator.device
+        self.slots = [_DeviceSlot(self.size, self.rows, dev, raw) for _ in range(2)]
+        if raw:
+            self.inv_scales = wp.array([1.0 / r.full_scale for r in readers], dtype=wp.float32, device=dev)
+        self.scale_dev = wp.array(self.scales, dtype=wp.float32, device=dev)
+        self.compute, self.h2d, self.d2h = wp.get_stream(dev), wp.Stream(dev), wp.Stream(dev)
+        self.in_flight = []  # (job, staging buffer, host slot, state) of chunks on their way to the host
+
+    def accumulate(self, job, buf, k):
+        frames, _ = self.upload(self.slots[k % len(self.slots)], buf, job)
+        self.estimator.accumulate(frames)
+        wp.synchronize_device(self.device)
+        self.reader.release(buf)
+
+    def correct(self, job, buf, k):
+        ds, hs = self.slots[k % len(self.slots)], self.out_ring[k % len(self.out_ring)]
+        n = job.stop - job.start
+        _wait(hs.pending)  # the host slot's frames have been written
+        frames, corrected = self.upload(ds, buf, job)
+        self.compute_chunk(ds, frames, corrected, n)
+        self.download(ds, hs, corrected, n)
+        state = self.snapshot(job)
+        if self.in_flight:  # while the device works on this chunk, the previous one goes to the writers
+            self.deliver_oldest()
+        self.in_flight.append((job, buf, hs, state))
+
+    def upload(self, ds, buf, job):
+        """Queue the chunk's host-to-device copy (and normalisation) so that the
+        compute stream may use ``ds.frames``; returns the frames and output views."""
+        count = (job.stop - job.start) * self.n_pix
+        self.h2d.wait_event(ds.computed)  # the chunk that used ds before has been computed
+        wp.copy(ds.counts if self.raw else ds.frames, buf, count=count, stream=self.h2d)
+        self.h2d.record_event(ds.uploaded)
+        self.compute.wait_event(ds.uploaded)
+        self.compute.wait_event(ds.downloaded)  # ds.out is free again
+        if self.raw:
+            wp.launch(parameter_kernels.normalise_counts, count,
+                      inputs=[ds.counts, self.height * self.width, self.batch, self.inv_scales], outputs=[ds.frames],
+                      device=self.device, stream=self.compute)
+        return ds.frames[:count], ds.out[:count]
+
+    def compute_chunk(self, ds, frames, corrected, n):
+        """``step`` and the scaling on the compute stream: a full chunk is
+        captured once per slot as a CUDA graph and replayed after, where the
+        estimator allows; ``Estimator.replayed`` then advances its counters."""
+        if self.use_graphs and n == self.chunk_frames and self.estimator.graph_safe(n):
+            if ds.graph is None:
+                with wp.ScopedCapture(device=self.device, stream=self.compute) as capture:
+                    self.step(frames, corrected, ds)
+                ds.graph = capture.graph
+            else:
+                self.estimator.replayed(n)  # the replay does what the capture recorded
+            wp.capture_launch(ds.graph, stream=self.compute)
+        else:
+            self.step(frames, corrected, ds)
+        if self.rescale:
+            wp.launch(parameter_kernels.scale_images, corrected.shape[0],
+                      inputs=[corrected, self.height * self.width, self.batch, self.scale_dev], device=self.device,
+                      stream=self.compute)
+
+    def download(self, ds, hs, corrected, n):
+        """Queue the copies of the chunk's results into ``hs`` after its compute."""
+        self.compute.record_event(ds.computed)
+        self.d2h.wait_event(ds.computed)
+        wp.copy(hs.out, corrected, count=corrected.shape[0], stream=self.d2h)
+        sums = SUMS_PER_ROW * n * self.batch * self.height
+        wp.copy(hs.sums_raw, ds.sums_raw, count=sums, stream=self.d2h)
+        wp.copy(hs.sums_corr, ds.sums_corr, count=sums, stream=self.d2h)
+        self.d2h.record_event(ds.downloaded)
+        self.d2h.record_event(hs.ready)
+
+    def snapshot(self, job):
+        """As ``_Pipeline.snapshot``, once the compute stream (the state's only
+        writer) has finished ``job``: a stall only at checkpoints."""
+        if not self.checkpoint_due(job):
+            return None
+        wp.synchronize_stream(self.compute)
+        return self.estimator.state_dict()
+
+    def deliver_oldest(self):
+        job, buf, hs, state = self.in_flight.pop(0)
+        wp.synchronize_event(hs.ready)  # its results have reached the host
+        self.deliver(job, buf, hs, state)
+
+    def drain(self):
+        while self.in_flight:
+            self.deliver_oldest()
+        wp.synchronize_device(self.device)
+
+    def close(self):
+        wp.synchronize_device(self.device)  # no copy may still target a buffer being freed
+
+
+class _Reader:
+    """The reader thread: reads the plan's chunks, in order, into free staging
+    buffers and hands ``(job, buffer)`` (``(job, None)`` for a ``finish``)
+    through a bounded queue; iterating yields them and raises the thread's
+    error. ``raw``: buffers of integer counts (``FrameReader.read_counts``)."""
+
+    def __init__(self, readers, jobs, buffers, depth, view, raw):
+        self.readers, self.jobs, self.view, self.raw = readers, jobs, view, raw
+        self.free = queue.Queue()
+        for buf in buffers:
+            self.free.put(buf)
+        self.ready = queue.Queue(maxsize=depth)
+        self.stopped = threading.Event()
+        self.thread = threading.Thread(target=self._loop, name="nuc-warp-reader", daemon=True)
+
+    def start(self):
+        self.thread.start()
+
+    def release(self, buf):
+        """A staging buffer may be refilled."""
+        self.free.put(buf)
+
+    def close(self):
+        self.stopped.set()
+        self.thread.join()
+
+    def __iter__(self):
+        while True:
+            item = self.ready.get()
+            if item is _STOP:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+    def _put(self, item):
+        while not self.stopped.is_set():
             try:
-                ready.put(item, timeout=0.1)
+                self.ready.put(item, timeout=0.1)
                 return
             except queue.Full:
                 pass
 
-    def read_loop():
+    def _free_buffer(self):
+        """A free staging buffer, or None once the run is stopped."""
+        while not self.stopped.is_set():
+            try:
+                return self.free.get(timeout=0.1)
+            except queue.Empty:
+                pass
+        return None
+
+    def _loop(self):
         try:
-            for job in jobs:
-                if stop.is_set():
+            for job in self.jobs:
+                if self.stopped.is_set():
                     return
                 if job.kind == "finish":
-                    put((job, None))
+                    self._put((job, None))
                     continue
-                buf = None
-                while buf is None and not stop.is_set():
-                    try:
-                        buf = free_in.get(timeout=0.1)
-                    except queue.Empty:
-                        pass
+                buf = self._free_buffer()
                 if buf is None:
                     return
-                view = buf.numpy()[: (job.stop - job.start) * n_pix].reshape(-1, batch, height, width)
-                for b, r in enumerate(readers):
-                    if raw:
+                view = self.view(buf, job)
+                for b, r in enumerate(self.readers):
+                    if self.raw:
                         view[:, b] = r.read_counts(job.start, job.stop)
                     else:
                         r.read(job.start, job.stop, out=view[:, b])
-                put((job, buf))
-            put(_STOP)
+                self._put((job, buf))
+            self._put(_STOP)
         except BaseException as exc:  # handed to the main thread
-            put(exc)
-
-    reader = threading.Thread(target=read_loop, name="nuc-warp-reader", daemon=True)
-    rows_max = chunk_frames * batch * height
-    out_ring = [_HostSlot(size, rows_max, dev) for _ in range(depth + 1)]
-    # CUDA: two chunks in flight on the device, each with its own buffers and graph
-    dev_slots = [_DeviceSlot(size, rows_max, dev, raw) for _ in range(2)] if cuda else [None]
-    if raw:
-        inv_scales = wp.array([1.0 / r.full_scale for r in readers], dtype=wp.float32, device=dev)
-    compute = wp.get_stream(dev) if cuda else None
-    h2d = wp.Stream(dev) if cuda else None
-    d2h = wp.Stream(dev) if cuda else None
-    in_flight = []  # (job, input buffer, host slot, state) whose results are on their way to the host
-    saves = []  # (stop, state, futures of the writes of every frame before stop)
-
-    def step(frames, corrected, sums):
-        if estimator.lookahead:
-            estimator.correct(frames, corrected)
-        else:
-            estimator.process(frames, corrected)
-        launch_roughness(frames, height, width, sums.sums_raw)
-        launch_roughness(corrected, height, width, sums.sums_corr)
-
-    def upload(ds, buf, count):
-        """Queue the chunk's host-to-device copy (and normalisation) so that the
-        compute stream may use ``ds.frames``; returns the frames and output views."""
-        if not cuda:
-            return buf[:count], None
-        h2d.wait_event(ds.computed)  # the chunk that used ds before has been computed
-        wp.copy(ds.counts if raw else ds.frames, buf, count=count, stream=h2d)
-        h2d.record_event(ds.uploaded)
-        compute.wait_event(ds.uploaded)
-        compute.wait_event(ds.downloaded)  # ds.out is free again
-        if raw:
-            wp.launch(parameter_kernels.normalise_counts, count,
-                      inputs=[ds.counts, height * width, batch, inv_scales], outputs=[ds.frames], device=dev,
-                      stream=compute)
-        return ds.frames[:count], ds.out[:count]
-
-    def snapshot(job):
-        """The estimator state after ``job`` when a checkpoint is due there.
-        Called before the next chunk is queued; on CUDA it waits for the
-        compute stream (the state's only writer) to finish ``job``, then
-        copies: a stall only at checkpoints."""
-        if checkpoint is None or job.stop >= num_frames:
-            return None
-        if estimator.lookahead and job.stop % estimator.lookahead:
-            return None  # the non-causal method resumes at block boundaries only
-        if not checkpoint.due(job.stop):
-            return None
-        if cuda:
-            wp.synchronize_stream(compute)
-        return estimator.state_dict()
-
-    def save_written():
-        while saves and all(f.done() for f in saves[0][2]):
-            stop, state, futures = saves.pop(0)
-            for f in futures:
-                f.result()  # a failed write is raised, and no checkpoint claims its frame
-            checkpoint.save(stop, state)
-
-    def deliver(job, buf, hs, state=None):
-        """Wait for a chunk's results on the host and hand them to on_chunk."""
-        if cuda:
-            wp.synchronize_event(hs.ready)
-        free_in.put(buf)
-        n = job.stop - job.start
-        rows = n * batch * height
-        sums_corr = hs.sums_corr.numpy()[: SUMS_PER_ROW * rows]
-        _check_finite(nonfinite_from_sums(sums_corr, height).reshape(n, batch), job.start, readers)
-        rough_raw = roughness_from_sums(hs.sums_raw.numpy()[: SUMS_PER_ROW * rows], height).reshape(n, batch)
-        rough_corr = roughness_from_sums(sums_corr, height).reshape(n, batch)
-        host = hs.out.numpy()[: n * n_pix].reshape(n, batch, height, width)
-        if rescale and not cuda:
-            host *= scales[None, :, None, None]
-        hs.pending = list(on_chunk(job.start, host, rough_raw, rough_corr))
-        if state is not None:  # chunks are delivered in order: these are the writes of frames < job.stop
-            saves.append((job.stop, state, [f for slot in out_ring for f in slot.pending]))
-        save_written()
-
-    def drain():
-        while in_flight:
-            deliver(*in_flight.pop(0))
-        if cuda:
-            wp.synchronize_device(dev)
-
-    reader.start()
-    chunk = 0
-    try:
-        while True:
-            item = ready.get()
-            if item is _STOP:
-                break
-            if isinstance(item, BaseException):
-                raise item
-            job, buf = item
-            if job.kind == "finish":
-                drain()
-                estimator.finish()
-                continue
-            n = job.stop - job.start
-            count = n * n_pix
-            ds = dev_slots[chunk % len(dev_slots)]
-            hs = out_ring[chunk % len(out_ring)]
-            chunk += 1
-            if job.kind == "accumulate":
-                drain()
-                frames, _ = upload(ds, buf, count)
-                estimator.accumulate(frames)
-                if cuda:
-                    wp.synchronize_device(dev)
-                free_in.put(buf)
-                continue
-            _wait(hs.pending)  # the host slot's frames have been written
-            frames, corrected = upload(ds, buf, count)
-            if not cuda:  # the estimator works in the host slot's buffers
-                corrected = hs.out[:count]
-            sums = ds if cuda else hs
-            if cuda and use_graphs and n == chunk_frames and estimator.graph_safe(n):
-                if ds.graph is None:
-                    with wp.ScopedCapture(device=dev, stream=compute) as capture:
-                        step(frames, corrected, sums)
-                    ds.graph = capture.graph
-                else:
-                    estimator.frames_seen += n  # the replay does what the capture recorded
-                wp.capture_launch(ds.graph, stream=compute)
-            else:
-                step(frames, corrected, sums)
-            if cuda:
-                if rescale:
-                    wp.launch(parameter_kernels.scale_images, count,
-                              inputs=[corrected, height * width, batch, scale_dev], device=dev, stream=compute)
-                compute.record_event(ds.computed)
-                d2h.wait_event(ds.computed)
-                wp.copy(hs.out, corrected, count=count, stream=d2h)
-                rows = n * batch * height
-                wp.copy(hs.sums_raw, ds.sums_raw, count=SUMS_PER_ROW * rows, stream=d2h)
-                wp.copy(hs.sums_corr, ds.sums_corr, count=SUMS_PER_ROW * rows, stream=d2h)
-                d2h.record_event(ds.downloaded)
-                d2h.record_event(hs.ready)
-                state = snapshot(job)
-                # while the device works on this chunk, the previous one goes to the writers
-                if in_flight:
-                    deliver(*in_flight.pop(0))
-                in_flight.append((job, buf, hs, state))
-            else:
-                deliver(job, buf, hs, snapshot(job))
-        drain()
-        for hs in out_ring:
-            _wait(hs.pending)  # checkpoints still pending are dropped: the run is done
-    except BaseException:
-        for hs in out_ring:
-            for f in hs.pending:
-                f.cancel()
-        raise
-    finally:
-        stop.set()
-        reader.join()
-        if cuda:
-            wp.synchronize_device(dev)  # no copy may still target a buffer being freed
+            self._put(exc)
 
 
 class _HostSlot:

@@ -110,7 +110,10 @@ class StatisticalEstimator(Estimator):
         return corrected
 
     def accumulate(self, frames: wp.array) -> None:
-        """Non-causal first pass: add a chunk to the block moments only."""
+        """Non-causal first pass: add a chunk to the block moments only (a
+        block's estimate is made when its last frame is added)."""
+        if not self.lookahead:
+            super().accumulate(frames)  # raises: the causal method has one pass
         self._runs(frames, frames, write=False)
 
     def _runs(self, frames, corrected, write):
@@ -124,9 +127,12 @@ class StatisticalEstimator(Estimator):
             t += run
 
     def correct(self, frames: wp.array, corrected: wp.array | None = None) -> wp.array:
-        """Non-causal second pass: correct a chunk with the current estimate."""
+        """Causal: ``process``. Non-causal, the second pass: correct a chunk
+        with the current estimate (of its block, accumulated first)."""
         from .kernels import parameters as parameter_kernels
 
+        if not self.lookahead:
+            return self.process(frames, corrected)
         corrected = wp.empty_like(frames) if corrected is None else corrected
         for t in range(frames.shape[0] // self.num_pixels):
             wp.launch(parameter_kernels.apply_correction, self.num_pixels,
