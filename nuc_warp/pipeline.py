@@ -283,9 +283,9 @@ class _CudaPipeline(_Pipeline):
         self.raw, self.use_graphs = raw, use_graphs
         dev = self.device = self.estimator.device
         self.slots = [_DeviceSlot(self.size, self.rows, dev, raw) for _ in range(2)]
+        self.scale_dev = wp.array(self.scales, dtype=wp.float32, device=dev)
         if raw:
             self.inv_scales = wp.array([1.0 / r.full_scale for r in readers], dtype=wp.float32, device=dev)
-        self.scale_dev = wp.array(self.scales, dtype=wp.float32, device=dev)
         self.compute, self.h2d, self.d2h = wp.get_stream(dev), wp.Stream(dev), wp.Stream(dev)
         self.in_flight = []  # (job, staging buffer, host slot, state) of chunks on their way to the host
 
