@@ -276,6 +276,6 @@ def accumulate_moments_x4(
 ):
     """``accumulate_moments`` for 4 consecutive pixels per thread; launch over
     B*H*W/4. Needs B*H*W % 4 == 0, 16-byte aligned arrays and ``frame_offset``
-    % 4 == 0 (nuc_warp.estimator.strips_fit)."""
+    % 4 == 0 (nuc_warp.variants.strips_fit)."""
     accumulate_x4_cpp(frames, frame_offset, num_frames, count, gain, offset, write_corrected, wp.tid(), shift, mean,
                       m2, corrected)

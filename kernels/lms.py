@@ -38,8 +38,8 @@ Several kernels compute the same step (tests hold each to NumPy):
   which runs a launch as one serial loop. Column sums of 3 rows are formed
   once per column instead of recomputing 9 neighbours per pixel; gate.
 
-The strips and x4 kernels take no gate: the driver (nuc_warp/lms.py,
-``GATED_KERNELS``) runs a gated step on a variant that has one.
+The strips and x4 kernels take no gate: the driver's table of variants
+(nuc_warp/lms.py, ``KERNELS``) runs a gated step on a variant that has one.
 """
 
 import warp as wp
@@ -608,7 +608,7 @@ def _strips_kernel(cross: bool, adaptive: bool):
         ``rows_per_thread`` rows per thread; launch over
         B * ceil(H / rows_per_thread) * W/4. Needs W % 4 == 0, every array
         16-byte aligned and ``frame_offset`` % 4 == 0
-        (nuc_warp.estimator.strips_fit); other arguments as in
+        (nuc_warp.variants.strips_fit); other arguments as in
         ``update_lms_pixels``."""
         native(frames, frame_offset, gain_in, offset_in, height, width, step, inv_var, rows_per_thread, wp.tid(),
                gain_out, offset_out, corrected)

@@ -55,6 +55,10 @@ class Estimator:
     # subclasses extend both tuples with everything their step reads.
     state_arrays: tuple = ("gain", "offset")
     state_scalars: tuple = ("frames_seen", "samples")
+    # The step's kernel variants (a VariantTable, nuc_warp/variants.py) and
+    # the window radius they compute (LMS, RLS: window // 2).
+    variants = None
+    radius = 0
 
     def __init__(self, batch: int, height: int, width: int, device=None, sample_every: int = 0):
         if batch < 1 or height < 1 or width < 1:
@@ -75,6 +79,18 @@ class Estimator:
     def parameters(self) -> dict:
         """The method's parameters, for metadata and reports."""
         return {}
+
+    @property
+    def kernel(self) -> str:
+        """The step's kernel variant, a name of ``variants`` (default: the
+        table's choice for this estimator); tests and bench/ set it to compare
+        variants. Setting a name the table does not have, or one that does not
+        run on this device or window, raises InputError."""
+        return self._kernel
+
+    @kernel.setter
+    def kernel(self, name: str) -> None:
+        self._kernel = self.variants.check(name, self.device, self.radius)
 
     def step(self, frames: wp.array, frame_offset: int, corrected: wp.array) -> None:
         """Correct one frame of the batch (at ``frame_offset`` in ``frames``) into
@@ -223,13 +239,6 @@ class Estimator:
             for observer in self.observers:
                 observer(self.samples, a, b)
         self.samples += 1
-
-
-def strips_fit(width: int, frame_offset: int, *arrays) -> bool:
-    """Whether the 16-byte vector-load kernels (kernels/strips.py) may run:
-    rows of ``width`` values (W, or B*H*W for per-pixel kernels) a multiple of
-    4, ``frame_offset`` a multiple of 4 and every array's data 16-byte aligned."""
-    return width % 4 == 0 and frame_offset % 4 == 0 and all(a.ptr % 16 == 0 for a in arrays)
 
 
 def strip_rows(num_pixels: int) -> int:

@@ -7,8 +7,9 @@ import warp as wp
 
 from . import reference
 from .errors import InputError
-from .estimator import Estimator, strip_rows, strips_fit
+from .estimator import Estimator, strip_rows
 from .kernels import lms as lms_kernels
+from .variants import Variant, VariantTable
 
 NEIGHBOURHOODS = ("box", "cross")
 
@@ -48,6 +49,62 @@ def reference_deviation(frame: np.ndarray, radius: int, cross: bool) -> float:
     return max(float(np.sqrt(median)), MIN_ADAPTIVE_SCALE)
 
 
+# The step's kernel variants (kernels/lms.py): one launch per step, each
+# reading the state (gain, offset), writing the next state (_gain_next,
+# _offset_next) and the corrected frame. ``inv_var``: the adaptive step's
+# 1/scale^2 (0 without it).
+
+def _launch_image(est, frames, frame_offset, corrected, inv_var):
+    wp.launch(lms_kernels.update_lms_image, est.batch,
+              inputs=[frames, frame_offset, est.gain, est.offset, *est._common(inv_var), est.gate, est.last_update,
+                      est._scratch],
+              outputs=[est._gain_next, est._offset_next, corrected], device=est.device)
+
+
+def _launch_strips(est, frames, frame_offset, corrected, inv_var):
+    k = est.rows_per_thread
+    wp.launch(lms_kernels.STRIPS_KERNELS[(est.neighbourhood == "cross", est.adaptive)],
+              est.batch * (-(-est.height // k)) * (est.width // 4),
+              inputs=[frames, frame_offset, est.gain, est.offset, est.height, est.width, est.step_size, inv_var, k],
+              outputs=[est._gain_next, est._offset_next, corrected], device=est.device)
+
+
+def _launch_3x3_x4(est, frames, frame_offset, corrected, inv_var):
+    wp.launch(lms_kernels.update_lms_3x3_x4, est.batch * est.height * ((est.width + 3) // 4),
+              inputs=[frames, frame_offset, est.gain, est.offset, *est._common(inv_var)],
+              outputs=[est._gain_next, est._offset_next, corrected], device=est.device)
+
+
+def _launch_3x3(est, frames, frame_offset, corrected, inv_var):
+    wp.launch(lms_kernels.update_lms_3x3, est.num_pixels,
+              inputs=[frames, frame_offset, est.gain, est.offset, *est._common(inv_var), est.gate, est.last_update],
+              outputs=[est._gain_next, est._offset_next, corrected], device=est.device)
+
+
+def _launch_pixels(est, frames, frame_offset, corrected, inv_var):
+    wp.launch(lms_kernels.update_lms_pixels, est.num_pixels,
+              inputs=[frames, frame_offset, est.gain, est.offset, est.height, est.width, est.window // 2,
+                      int(est.neighbourhood == "cross"), est.step_size, int(est.adaptive), inv_var, est.gate,
+                      est.last_update],
+              outputs=[est._gain_next, est._offset_next, corrected], device=est.device)
+
+
+# The LMS variants in order of preference (nuc_warp/variants.py has the rule):
+# CPU, 3x3: ``image`` (one thread per image, vectorised C++ rows; Warp's CPU
+# backend runs a launch as one serial loop). CUDA, 3x3: ``strips`` (4 columns
+# x ``rows_per_thread`` rows per thread, 16-byte loads) when W % 4 == 0, else
+# (and for a buffer that is not 16-byte aligned) ``3x3_x4``, 4 pixels of a
+# row per thread; with a gate ``3x3``, one pixel per thread. Larger windows:
+# ``pixels``.
+KERNELS = VariantTable("LMS", [
+    Variant("image", _launch_image, devices=("cpu",), default_on=("cpu",), max_radius=1, gate=True),
+    Variant("strips", _launch_strips, default_on=("cuda",), max_radius=1, quads=True, fallback="3x3_x4"),
+    Variant("3x3_x4", _launch_3x3_x4, default_on=("cuda",), max_radius=1, fallback="3x3"),
+    Variant("3x3", _launch_3x3, default_on=("cuda",), max_radius=1, gate=True),
+    Variant("pixels", _launch_pixels, default_on=("cpu", "cuda"), gate=True),
+])
+
+
 class LMSEstimator(Estimator):
     """Per-frame LMS: ``x = g*y + o``, ``E = x - mean_window(x)``,
     ``g -= eta*E*y``, ``o -= eta*E``; g = 1, o = 0 at start.
@@ -82,13 +139,15 @@ class LMSEstimator(Estimator):
         gain, offset: g, o after the last step, wp.array float32 (B*H*W,).
         last_update: with a gate, each pixel's raw value at its last update,
             wp.array float32 (B*H*W,), normalised units.
-        kernel: the kernel variant (``KERNELS``, default ``default_kernel``);
-            tests and bench/ set it to compare variants. A gated step runs on
-            a variant in ``GATED_KERNELS`` (``3x3`` for the others).
+        kernel: the kernel variant, a name of ``KERNELS`` (default: its
+            choice for the device, window and gate); tests and bench/ set it
+            to compare variants. A gated step runs on a variant with a gate
+            (``3x3`` for those without).
         rows_per_thread: strip height of the "strips" kernel (estimator.strip_rows).
     """
 
     method = "lms"
+    variants = KERNELS
 
     def __init__(self, batch, height, width, device=None, *, step: float = 0.05, window: int = 3,
                  neighbourhood: str = "box", adaptive: bool = False, adaptive_scale: float | None = None,
@@ -126,9 +185,13 @@ class LMSEstimator(Estimator):
             self.state_arrays = Estimator.state_arrays + ("last_update",)
         if self.adaptive:  # set from the first frame when not given
             self.state_scalars = Estimator.state_scalars + ("adaptive_scale",)
-        self.kernel = default_kernel(self.device, self.window, width)
+        self.kernel = KERNELS.default(self.device, self.radius, width, gate=self.gate > 0)
         self.rows_per_thread = strip_rows(self.num_pixels)  # the "strips" kernel: rows per CUDA thread
         self._scratch = wp.empty(4 * batch * width, dtype=wp.float32, device=self.device)  # "image" rows
+
+    @property
+    def radius(self) -> int:
+        return self.window // 2
 
     @property
     def parameters(self) -> dict:
@@ -150,72 +213,26 @@ class LMSEstimator(Estimator):
                 and self.constraint_fits(num_frames))
 
     def step_kernel(self, frame_offset, frames, corrected) -> str:
-        """The variant that runs this step: ``kernel``, or the one that can."""
-        kernel = self.kernel
-        if kernel not in KERNELS:
-            raise InputError(f"unknown LMS kernel '{kernel}': expected one of {', '.join(KERNELS)}")
-        if kernel != "pixels" and self.window != 3:
-            raise InputError(f"LMS kernel '{kernel}' serves the 3x3 window only, got window {self.window}")
-        if kernel == "strips" and not strips_fit(self.width, frame_offset, frames, corrected, self.gain,
-                                                 self.offset, self._gain_next, self._offset_next):
-            kernel = "3x3_x4"  # e.g. frames in a buffer that is not 16-byte aligned
-        if self.gate and kernel not in GATED_KERNELS:
-            kernel = "3x3"
-        return kernel
+        """The variant that runs this step: ``kernel``, or down its fallbacks
+        the first that can (a buffer not 16-byte aligned, a gate)."""
+        arrays = (frames, corrected, self.gain, self.offset, self._gain_next, self._offset_next)
+        return self.variants.for_step(self.kernel, self.width, frame_offset, arrays, gate=self.gate > 0).name
+
+    def _common(self, inv_var):
+        """The launch arguments the 3x3 kernels share after the state."""
+        return [self.height, self.width, int(self.neighbourhood == "cross"), self.step_size, int(self.adaptive),
+                inv_var]
 
     def step(self, frames, frame_offset, corrected):
-        cross = int(self.neighbourhood == "cross")
-        state = [self.gain, self.offset]
-        outputs = [self._gain_next, self._offset_next, corrected]
         if self.gate and self.frames_seen == 0:  # the first frame is the gate's first reference
             wp.copy(self.last_update, frames, 0, frame_offset, self.num_pixels)
         if self.adaptive and self.adaptive_scale is None:  # once: a host copy of the first frame
             first = frames[frame_offset:frame_offset + self.num_pixels].numpy()
             self.adaptive_scale = reference_deviation(first.reshape(self.batch, self.height, self.width),
-                                                      self.window // 2, bool(cross))
+                                                      self.window // 2, self.neighbourhood == "cross")
         inv_var = 1.0 / (self.adaptive_scale * self.adaptive_scale) if self.adaptive else 0.0
-        gating = [self.gate, self.last_update]
-        common = [self.height, self.width, cross, self.step_size, int(self.adaptive), inv_var]
-        kernel = self.step_kernel(frame_offset, frames, corrected)
-        if kernel == "image":
-            wp.launch(lms_kernels.update_lms_image, self.batch,
-                      inputs=[frames, frame_offset, *state, *common, *gating, self._scratch], outputs=outputs,
-                      device=self.device)
-        elif kernel == "strips":
-            k = self.rows_per_thread
-            wp.launch(lms_kernels.STRIPS_KERNELS[(bool(cross), self.adaptive)],
-                      self.batch * (-(-self.height // k)) * (self.width // 4),
-                      inputs=[frames, frame_offset, *state, self.height, self.width, self.step_size, inv_var, k],
-                      outputs=outputs, device=self.device)
-        elif kernel == "3x3_x4":
-            wp.launch(lms_kernels.update_lms_3x3_x4, self.batch * self.height * ((self.width + 3) // 4),
-                      inputs=[frames, frame_offset, *state, *common], outputs=outputs, device=self.device)
-        elif kernel == "3x3":
-            wp.launch(lms_kernels.update_lms_3x3, self.num_pixels,
-                      inputs=[frames, frame_offset, *state, *common, *gating], outputs=outputs, device=self.device)
-        else:
-            wp.launch(lms_kernels.update_lms_pixels, self.num_pixels,
-                      inputs=[frames, frame_offset, *state, self.height, self.width, self.window // 2, cross,
-                              self.step_size, int(self.adaptive), inv_var, *gating],
-                      outputs=outputs, device=self.device)
+        self.variants[self.step_kernel(frame_offset, frames, corrected)].launch(self, frames, frame_offset,
+                                                                                 corrected, inv_var)
         self.gain, self._gain_next = self._gain_next, self.gain
         self.offset, self._offset_next = self._offset_next, self.offset
 
-
-KERNELS = ("image", "strips", "3x3_x4", "3x3", "pixels")
-GATED_KERNELS = ("image", "3x3", "pixels")  # the variants with a gate
-
-
-def default_kernel(device, window: int, width: int) -> str:
-    """The LMS kernel variant (kernels/lms.py) for a device and window.
-
-    CPU, 3x3: ``image`` (one thread per image, vectorised C++ rows; Warp's CPU
-    backend runs a launch as one serial loop). CUDA, 3x3: ``strips`` (4 columns
-    x ``rows_per_thread`` rows per thread, 16-byte loads) when W % 4 == 0, else
-    ``3x3_x4``. Larger windows: ``pixels``.
-    """
-    if window != 3:
-        return "pixels"
-    if device.is_cpu:
-        return "image"
-    return "strips" if width % 4 == 0 else "3x3_x4"

@@ -6,8 +6,9 @@ import numpy as np
 import warp as wp
 
 from .errors import InputError
-from .estimator import Estimator, strip_rows, strips_fit
+from .estimator import Estimator, strip_rows
 from .kernels import rls as rls_kernels
+from .variants import Variant, VariantTable
 
 FILTERS = ("box", "gaussian")
 
@@ -26,6 +27,51 @@ def filter_taps(window: int, kind: str = "box", sigma: float | None = None) -> n
         raise InputError(f"Gaussian sigma must be > 0, got {sigma}")
     t = np.arange(window) - window // 2
     return np.exp(-0.5 * (t / sigma) ** 2).astype(np.float32)
+
+
+# The step's kernel variants (kernels/rls.py): each corrects the frame,
+# filters it and updates g, o, P.
+
+def _launch_image(est, frames, frame_offset, corrected):
+    wp.launch(rls_kernels.update_rls_image, est.batch,
+              inputs=[frames, frame_offset, est.height, est.width, est.taps, est.radius, est.forgetting, est.p_min,
+                      est.p_max, est._scratch, est._rows],
+              outputs=[corrected, *est._state()], device=est.device)
+
+
+def _launch_strips(est, frames, frame_offset, corrected):
+    k = est.rows_per_thread
+    wp.launch(rls_kernels.update_rls_strips, est.batch * (-(-est.height // k)) * (est.width // 4),
+              inputs=[frames, frame_offset, est.gain, est.offset, est.height, est.width, est.taps, est.radius,
+                      est.forgetting, est.p_min, est.p_max, k],
+              outputs=[est._gain_next, est._offset_next, est.p11, est.p12, est.p22, corrected], device=est.device)
+    est.gain, est._gain_next = est._gain_next, est.gain  # g and o ping-pong, P is updated in place
+    est.offset, est._offset_next = est._offset_next, est.offset
+
+
+def _launch_rows(est, frames, frame_offset, corrected):
+    wp.launch(rls_kernels.correct_and_filter_rows, est.num_pixels,
+              inputs=[frames, frame_offset, est.gain, est.offset, est.height, est.width, est.taps, est.radius],
+              outputs=[corrected, est._rows], device=est.device)
+    wp.launch(rls_kernels.update_rls, est.num_pixels,
+              inputs=[frames, frame_offset, est._rows, est.height, est.width, est.taps, est.radius, est.forgetting,
+                      est.p_min, est.p_max],
+              outputs=est._state(), device=est.device)
+
+
+# The RLS variants in order of preference (nuc_warp/variants.py has the rule):
+# ``image`` on the CPU (one thread per image, vectorised C++ rows); on CUDA
+# ``strips`` (one launch, 4 columns x ``rows_per_thread`` rows per thread,
+# 16-byte loads) when W % 4 == 0 and the window is at most 9 (the filtered
+# rows it keeps in registers), else (and for a buffer that is not 16-byte
+# aligned) ``rows``: two launches, the corrected frame filtered along rows,
+# then the column pass and update.
+KERNELS = VariantTable("RLS", [
+    Variant("image", _launch_image, devices=("cpu",), default_on=("cpu",)),
+    Variant("strips", _launch_strips, default_on=("cuda",), max_radius=rls_kernels.MAX_STRIPS_RADIUS, quads=True,
+            fallback="rows"),
+    Variant("rows", _launch_rows, default_on=("cuda",)),
+])
 
 
 class RLSEstimator(Estimator):
@@ -47,12 +93,14 @@ class RLSEstimator(Estimator):
     Attributes:
         gain, offset: g, o, wp.array float32 (B*H*W,).
         p11, p12, p22: P per pixel, wp.array float32 (B*H*W,).
-        kernel: the kernel variant (``KERNELS``, default ``default_kernel``);
-            tests and bench/ set it to compare variants.
+        kernel: the kernel variant, a name of ``KERNELS`` (default: its
+            choice for the device and window); tests and bench/ set it to
+            compare variants.
         rows_per_thread: strip height of the "strips" kernel (estimator.strip_rows).
     """
 
     method = "rls"
+    variants = KERNELS
     state_arrays = ("gain", "offset", "p11", "p12", "p22")
 
     def __init__(self, batch, height, width, device=None, *, forgetting: float = 0.995, delta: float = 1.0,
@@ -84,8 +132,12 @@ class RLSEstimator(Estimator):
         self._gain_next = wp.empty(n, dtype=wp.float32, device=dev)
         self._offset_next = wp.empty(n, dtype=wp.float32, device=dev)
         self._scratch = wp.empty(batch * width, dtype=wp.float32, device=dev)  # the "image" kernel's row
-        self.kernel = default_kernel(self.device, self.window, width)
+        self.kernel = KERNELS.default(self.device, self.radius, width)
         self.rows_per_thread = strip_rows(self.num_pixels)  # the "strips" kernel: rows per CUDA thread
+
+    @property
+    def radius(self) -> int:
+        return self.window // 2
 
     @property
     def parameters(self) -> dict:
@@ -98,48 +150,10 @@ class RLSEstimator(Estimator):
         # "strips" ping-pongs g and o: an even number of swaps ends where it started
         return self.kernel != "strips" or num_frames % 2 == 0
 
+    def _state(self):
+        return [self.gain, self.offset, self.p11, self.p12, self.p22]
+
     def step(self, frames, frame_offset, corrected):
-        dev, r = self.device, self.window // 2
-        state = [self.gain, self.offset, self.p11, self.p12, self.p22]
-        kernel = self.kernel
-        if kernel == "strips" and not strips_fit(self.width, frame_offset, frames, corrected, *state,
-                                                 self._gain_next, self._offset_next):
-            kernel = "rows"  # e.g. frames in a buffer that is not 16-byte aligned
-        if kernel == "image":
-            wp.launch(rls_kernels.update_rls_image, self.batch,
-                      inputs=[frames, frame_offset, self.height, self.width, self.taps, r, self.forgetting,
-                              self.p_min, self.p_max, self._scratch, self._rows],
-                      outputs=[corrected, *state], device=dev)
-        elif kernel == "strips":
-            k = self.rows_per_thread
-            wp.launch(rls_kernels.update_rls_strips, self.batch * (-(-self.height // k)) * (self.width // 4),
-                      inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, self.taps, r,
-                              self.forgetting, self.p_min, self.p_max, k],
-                      outputs=[self._gain_next, self._offset_next, self.p11, self.p12, self.p22, corrected],
-                      device=dev)
-            self.gain, self._gain_next = self._gain_next, self.gain
-            self.offset, self._offset_next = self._offset_next, self.offset
-        else:
-            wp.launch(rls_kernels.correct_and_filter_rows, self.num_pixels,
-                      inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, self.taps, r],
-                      outputs=[corrected, self._rows], device=dev)
-            wp.launch(rls_kernels.update_rls, self.num_pixels,
-                      inputs=[frames, frame_offset, self._rows, self.height, self.width, self.taps, r,
-                              self.forgetting, self.p_min, self.p_max],
-                      outputs=state, device=dev)
-
-
-KERNELS = ("image", "strips", "rows")
-
-
-def default_kernel(device, window: int, width: int) -> str:
-    """The RLS kernel variant (kernels/rls.py): ``image`` on the CPU (one
-    thread per image, vectorised C++ rows); on CUDA ``strips`` (one launch, 4
-    columns x ``rows_per_thread`` rows per thread, 16-byte loads) when
-    W % 4 == 0 and the window is at most 9, else ``rows`` (two launches: the
-    corrected frame filtered along rows, then the column pass and update)."""
-    if device.is_cpu:
-        return "image"
-    if width % 4 == 0 and window // 2 <= rls_kernels.MAX_STRIPS_RADIUS:
-        return "strips"
-    return "rows"
+        arrays = (frames, corrected, *self._state(), self._gain_next, self._offset_next)
+        self.variants.for_step(self.kernel, self.width, frame_offset, arrays).launch(self, frames, frame_offset,
+                                                                                   corrected)

@@ -6,8 +6,37 @@ import numpy as np
 import warp as wp
 
 from .errors import InputError
-from .estimator import Estimator, strips_fit
+from .estimator import Estimator
 from .kernels import block_stats as block_kernels
+from .variants import Variant, VariantTable
+
+
+# The accumulation's kernel variants (kernels/block_stats.py): each adds a
+# run of frames to the block moments (and corrects them when asked).
+
+def _launch_image(est, inputs, outputs):
+    wp.launch(block_kernels.accumulate_moments_image, est.batch, inputs=inputs + [est.height, est.width],
+              outputs=outputs, device=est.device)
+
+
+def _launch_x4(est, inputs, outputs):
+    wp.launch(block_kernels.accumulate_moments_x4, est.num_pixels // 4, inputs=inputs, outputs=outputs,
+              device=est.device)
+
+
+def _launch_pixels(est, inputs, outputs):
+    wp.launch(block_kernels.accumulate_moments, est.num_pixels, inputs=inputs, outputs=outputs, device=est.device)
+
+
+# The variants in order of preference (nuc_warp/variants.py has the rule):
+# ``image`` on the CPU (one thread per image, vectorised C++ loops); on CUDA
+# ``x4`` (4 pixels per thread, 16-byte loads) when B*H*W % 4 == 0, else (and
+# for a buffer that is not 16-byte aligned) ``pixels``.
+KERNELS = VariantTable("statistical", [
+    Variant("image", _launch_image, devices=("cpu",), default_on=("cpu",)),
+    Variant("x4", _launch_x4, default_on=("cuda",), quads=True, fallback="pixels"),
+    Variant("pixels", _launch_pixels, default_on=("cuda",)),
+])
 
 
 class StatisticalEstimator(Estimator):
@@ -44,9 +73,13 @@ class StatisticalEstimator(Estimator):
         detector_gain, detector_offset: a, b, wp.array float32 (B*H*W,).
         invalid: wp.array int32 (B*H*W,), 1 where the last block was invalid.
         invalid_counts: invalid pixels of each finished block, per sequence.
+        kernel: the accumulation's variant, a name of ``KERNELS`` (default:
+            its choice for the device and B*H*W); tests and bench/ set it to
+            compare variants.
     """
 
     method = "statistical"
+    variants = KERNELS
     state_arrays = ("gain", "offset", "detector_gain", "detector_offset", "shift", "mean", "m2", "estimated",
                     "invalid")
     state_scalars = ("frames_seen", "samples", "in_block", "t_min", "t_max")
@@ -84,10 +117,7 @@ class StatisticalEstimator(Estimator):
         self.invalid = wp.zeros(n, dtype=wp.int32, device=dev)
         self.invalid_counts = []
         self.in_block = 0
-        # the accumulation kernel (kernels/block_stats.py): "image" on the CPU
-        # (one thread per image, vectorised C++ loops); on CUDA "x4" (4 pixels
-        # per thread, 16-byte loads) when B*H*W % 4 == 0, else "pixels"
-        self.kernel = "image" if self.device.is_cpu else ("x4" if n % 4 == 0 else "pixels")
+        self.kernel = KERNELS.default(self.device, 0, n)  # the accumulation's variant (``KERNELS``)
 
     @property
     def parameters(self) -> dict:
@@ -144,19 +174,8 @@ class StatisticalEstimator(Estimator):
         inputs = [frames, frame_offset, num_frames, float(self.in_block + 1), self.gain, self.offset, int(write)]
         self.in_block += num_frames
         outputs = [self.shift, self.mean, self.m2, corrected]
-        kernel = self.kernel
-        if kernel == "x4" and not strips_fit(self.num_pixels, frame_offset, frames, corrected, self.gain,
-                                             self.offset, *outputs[:3]):
-            kernel = "pixels"  # e.g. frames in a buffer that is not 16-byte aligned
-        if kernel == "image":
-            wp.launch(block_kernels.accumulate_moments_image, self.batch,
-                      inputs=inputs + [self.height, self.width], outputs=outputs, device=self.device)
-        elif kernel == "x4":
-            wp.launch(block_kernels.accumulate_moments_x4, self.num_pixels // 4, inputs=inputs, outputs=outputs,
-                      device=self.device)
-        else:
-            wp.launch(block_kernels.accumulate_moments, self.num_pixels, inputs=inputs, outputs=outputs,
-                      device=self.device)
+        arrays = (frames, corrected, self.gain, self.offset, *outputs[:3])
+        self.variants.for_step(self.kernel, self.num_pixels, frame_offset, arrays).launch(self, inputs, outputs)
         if self.in_block == self.block:
             self._finish_block()
 

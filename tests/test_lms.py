@@ -5,9 +5,9 @@ import pytest
 import warp as wp
 
 from nuc_warp import LMSEstimator
-from nuc_warp.estimator import collect_history, strips_fit, to_device_frames
+from nuc_warp.estimator import collect_history, to_device_frames
 from nuc_warp import InputError
-from nuc_warp.lms import GATED_KERNELS, default_kernel, step_bound
+from nuc_warp.lms import KERNELS, step_bound
 from nuc_warp.metrics import mean_psnr, roughness_numpy
 from nuc_warp.reference import lms_step, lms_step_fast, local_variance
 from nuc_warp.simulate import simulate_sequence
@@ -54,8 +54,7 @@ def assert_rel(actual, expected, rtol=RTOL):
 
 WINDOWS = [(3, "box", False), (3, "cross", False), (3, "box", True), (3, "cross", True), (5, "box", False),
            (5, "cross", True)]
-KERNELS = ["image", "strips", "3x3_x4", "3x3", "pixels"]  # all but "pixels" serve 3x3 windows only
-CASES = [(k, *win) for k in KERNELS for win in WINDOWS if k == "pixels" or win[0] == 3]
+CASES = [(k, *win) for k in KERNELS.names for win in WINDOWS if KERNELS[k].computes(win[0] // 2)]
 
 
 @pytest.mark.parametrize("kernel,window,neighbourhood,adaptive", CASES)
@@ -73,7 +72,7 @@ def test_lms_kernel_matches_numpy(device, rng, kernel, window, neighbourhood, ad
     check_against_reference(est, frames, window, neighbourhood, adaptive)
 
 
-GATED_CASES = [(k, *win) for k in GATED_KERNELS for win in WINDOWS if k == "pixels" or win[0] == 3]
+GATED_CASES = [case for case in CASES if KERNELS[case[0]].gate]
 
 
 @pytest.mark.parametrize("kernel,window,neighbourhood,adaptive", GATED_CASES)
@@ -104,11 +103,12 @@ def test_gated_step_runs_on_a_variant_with_a_gate(device, rng, kernel):
     check_against_reference(est, frames, 3, "box", False, GATE)
 
 
-def check_against_reference(est, frames, window, neighbourhood, adaptive, gate=0.0):
+def check_against_reference(est, frames, window, neighbourhood, adaptive, gate=0.0, device_frames=None):
     n, b, h, w = frames.shape
-    device_frames = to_device_frames(frames, est.device)
-    if est.kernel == "strips" and not gate:  # the kernel must not fall back to 3x3_x4
-        assert strips_fit(w, 0, device_frames, est.gain, est.offset, est._gain_next, est._offset_next)
+    if device_frames is None:
+        device_frames = to_device_frames(frames, est.device)
+        if est.kernel == "strips" and not gate:  # the kernel must not fall back to 3x3_x4
+            assert est.step_kernel(0, device_frames, device_frames) == "strips"
     corrected = est.process(device_frames).numpy().reshape(n, b, h, w)
     g_ref, o_ref, x_ref = run_reference(frames, 0.2, window // 2, neighbourhood == "cross", adaptive, gate)
     assert_rel(corrected, x_ref)
@@ -120,6 +120,26 @@ def check_against_reference(est, frames, window, neighbourhood, adaptive, gate=0
         g_fixed, _, _ = run_reference(frames, 0.2, window // 2, neighbourhood == "cross", False, gate)
         assert np.abs(g_fixed - g_ref).max() > 0.2 * np.abs(g_fixed - 1.0).max()
     return g_ref, o_ref, x_ref
+
+
+def misaligned(frames, device):
+    """``frames`` on ``device`` in a buffer 4 bytes past a 16-byte boundary."""
+    flat = np.concatenate([[0.0], frames.ravel()]).astype(np.float32)
+    view = wp.array(flat, dtype=wp.float32, device=device)[1:]
+    assert view.ptr % 16 == 4
+    return view
+
+
+@pytest.mark.parametrize("width", [20, 17])
+def test_strips_fall_back_on_a_misaligned_buffer_or_width(device, rng, width):
+    """Frames in a buffer that is not 16-byte aligned, or W % 4 != 0: the
+    "strips" step runs on ``3x3_x4`` and still matches NumPy."""
+    frames = rng.uniform(0.1, 0.9, (4, 2, 9, width)).astype(np.float32)
+    est = LMSEstimator(2, 9, width, device, step=0.2, neighbourhood="cross")
+    est.kernel = "strips"
+    device_frames = misaligned(frames, device) if width % 4 == 0 else to_device_frames(frames, device)
+    assert est.step_kernel(0, device_frames, est._gain_next) == "3x3_x4"
+    check_against_reference(est, frames, 3, "cross", False, device_frames=device_frames)
 
 
 @pytest.mark.parametrize("shape,rows_per_thread", [((2, 4, 4), 1), ((1, 9, 8), 16), ((2, 13, 12), 5)])
@@ -135,12 +155,35 @@ def test_strips_kernel_at_any_strip_height(device, rng, shape, rows_per_thread, 
 
 
 def test_default_kernels():
-    assert default_kernel(wp.get_device("cpu"), 3, 640) == "image"
-    assert default_kernel(wp.get_device("cpu"), 5, 640) == "pixels"
+    cpu = wp.get_device("cpu")
+    assert KERNELS.default(cpu, 1, 640) == "image" and KERNELS.default(cpu, 1, 640, gate=True) == "image"
+    assert KERNELS.default(cpu, 2, 640) == "pixels"
     if wp.get_cuda_device_count():
         cuda = wp.get_device("cuda:0")
-        assert default_kernel(cuda, 3, 640) == "strips"
-        assert default_kernel(cuda, 3, 642) == "3x3_x4"
+        assert KERNELS.default(cuda, 1, 640) == "strips"
+        assert KERNELS.default(cuda, 1, 642) == "3x3_x4"
+        assert KERNELS.default(cuda, 1, 640, gate=True) == "3x3"
+        assert KERNELS.default(cuda, 2, 640) == "pixels"
+
+
+@pytest.mark.parametrize("kernel,window,message", [
+    ("strip", 3, "unknown LMS kernel 'strip': expected one of image, strips, 3x3_x4, 3x3, pixels"),
+    ("strips", 5, "LMS kernel 'strips' serves windows up to 3x3, got 5x5"),
+    ("3x3", 7, "LMS kernel '3x3' serves windows up to 3x3, got 7x7"),
+])
+def test_unknown_or_unsupported_kernel_is_an_error(device, kernel, window, message):
+    est = LMSEstimator(1, 8, 8, device, window=window, step=0.1)
+    with pytest.raises(InputError, match=message):
+        est.kernel = kernel
+    assert est.kernel == KERNELS.default(wp.get_device(device), window // 2, 8)  # unchanged
+
+
+def test_per_image_kernel_runs_on_the_cpu_only():
+    if not wp.get_cuda_device_count():
+        pytest.skip("no CUDA device")
+    est = LMSEstimator(1, 8, 8, "cuda:0")
+    with pytest.raises(InputError, match="LMS kernel 'image' runs on cpu only, not on cuda:0"):
+        est.kernel = "image"
 
 
 def test_fast_numpy_baseline_is_the_same_update(rng):

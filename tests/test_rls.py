@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import warp as wp
 
-from nuc_warp import RLSEstimator
-from nuc_warp.estimator import strips_fit, to_device_frames
+from nuc_warp import InputError, RLSEstimator
+from nuc_warp.estimator import to_device_frames
 from nuc_warp.metrics import mean_psnr
 from nuc_warp.reference import lowpass, rls_step
-from nuc_warp.rls import filter_taps
+from nuc_warp.rls import KERNELS, filter_taps
 from nuc_warp.simulate import simulate_sequence
 
 
@@ -17,7 +17,7 @@ def state_of(est, shape):
 
 
 @pytest.mark.parametrize("window,kind", [(5, "box"), (9, "gaussian"), (3, "gaussian")])
-@pytest.mark.parametrize("kernel", ["image", "strips", "rows"])
+@pytest.mark.parametrize("kernel", KERNELS.names)
 def test_rls_matches_numpy_over_many_frames(device, rng, window, kind, kernel):
     if kernel == "image" and not wp.get_device(device).is_cpu:
         pytest.skip("the per-image kernel is the CPU path")
@@ -34,16 +34,49 @@ def test_strips_kernel_at_any_strip_height(device, rng, shape, rows_per_thread):
     check_against_reference(device, rng, "strips", 9, "box", shape, rows_per_thread)
 
 
-def check_against_reference(device, rng, kernel, window, kind, shape, rows_per_thread):
+@pytest.mark.parametrize("width", [20, 19])
+def test_strips_fall_back_on_a_misaligned_buffer_or_width(device, rng, width):
+    """Frames in a buffer that is not 16-byte aligned, or W % 4 != 0: the
+    "strips" step runs on ``rows`` and still matches NumPy."""
+    check_against_reference(device, rng, "strips", 5, "box", (2, 9, width), rows_per_thread=2, misaligned=width == 20)
+
+
+def test_strips_kernel_is_refused_beyond_its_radius(device):
+    """Window 11 on "strips" (radius 5 > MAX_STRIPS_RADIUS) once ran and was
+    off NumPy by 2e-2 to 4e-2; it is an error, and the default takes another
+    kernel."""
+    est = RLSEstimator(1, 16, 16, device, window=11)
+    with pytest.raises(InputError, match="RLS kernel 'strips' serves windows up to 9x9, got 11x11"):
+        est.kernel = "strips"
+    assert est.kernel == ("image" if wp.get_device(device).is_cpu else "rows")
+    with pytest.raises(InputError, match="unknown RLS kernel 'strip': expected one of image, strips, rows"):
+        est.kernel = "strip"
+
+
+def test_default_kernels():
+    cpu = wp.get_device("cpu")
+    assert KERNELS.default(cpu, 2, 640) == "image" and KERNELS.default(cpu, 5, 642) == "image"
+    if wp.get_cuda_device_count():
+        cuda = wp.get_device("cuda:0")
+        assert KERNELS.default(cuda, 4, 640) == "strips"
+        assert KERNELS.default(cuda, 5, 640) == "rows" and KERNELS.default(cuda, 2, 642) == "rows"
+
+
+def check_against_reference(device, rng, kernel, window, kind, shape, rows_per_thread, misaligned=False):
     b, h, w = shape
     n = 40
     frames = rng.uniform(0.1, 0.9, (n, b, h, w)).astype(np.float32)
     # the step kernels alone (test_constraint.py holds the constrained estimator to NumPy)
     est = RLSEstimator(b, h, w, device, forgetting=0.98, delta=2.0, window=window, filter=kind, constraint="none")
     est.kernel, est.rows_per_thread = kernel, rows_per_thread
-    device_frames = to_device_frames(frames, device)
-    if kernel == "strips":  # the kernel must not fall back to "rows"
-        assert strips_fit(w, 0, device_frames, est.gain, est.offset, est._gain_next, est._offset_next, est.p11)
+    if misaligned:  # 4 bytes past a 16-byte boundary
+        device_frames = wp.array(np.concatenate([[0.0], frames.ravel()]).astype(np.float32), device=device)[1:]
+        assert device_frames.ptr % 16 == 4
+    else:
+        device_frames = to_device_frames(frames, device)
+    arrays = (device_frames, est._rows, *est._state(), est._gain_next, est._offset_next)
+    expected = "rows" if kernel == "strips" and (misaligned or w % 4) else kernel  # never a silent fallback
+    assert est.variants.for_step(kernel, w, 0, arrays).name == expected
     corrected = est.process(device_frames).numpy().reshape(n, b, h, w)
     taps = filter_taps(est.window, kind)
     ones, zeros = np.ones((b, h, w), np.float32), np.zeros((b, h, w), np.float32)

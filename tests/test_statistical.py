@@ -8,6 +8,7 @@ from nuc_warp import InputError, StatisticalEstimator
 from nuc_warp.estimator import collect_history, to_device_frames
 from nuc_warp.kernels import block_stats
 from nuc_warp.reference import block_estimate
+from nuc_warp.statistical import KERNELS
 from nuc_warp.simulate import simulate_sequence
 
 
@@ -68,6 +69,41 @@ def test_every_kernel_gives_the_same_block_estimate(device_name, rng):
     for other in maps[1:]:  # the image kernel multiplies by 1/count instead of dividing: 1-ulp differences
         for a, b in zip(maps[0], other):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("shape,misaligned", [((2, 9, 12), True), ((1, 9, 11), False)])
+def test_x4_falls_back_on_a_misaligned_buffer_or_size(device, rng, shape, misaligned):
+    """Frames in a buffer that is not 16-byte aligned, or B*H*W % 4 != 0: the
+    "x4" accumulation runs on ``pixels`` and still matches NumPy."""
+    frames = rng.uniform(0.2, 0.7, (40, *shape)).astype(np.float32)
+    flat = np.concatenate([[0.0] * misaligned, frames.ravel()]).astype(np.float32)
+    device_frames = wp.array(flat, dtype=wp.float32, device=device)[int(misaligned):]
+    est = StatisticalEstimator(*shape, device, block=20, t_min=0.2, t_max=0.7)
+    est.kernel = "x4"
+    arrays = (device_frames, est.mean, est.m2, est.shift)
+    assert est.variants.for_step("x4", est.num_pixels, 0, arrays).name == "pixels"
+    corrected = est.process(device_frames).numpy().reshape(frames.shape)
+    a1, b1, _ = block_estimate(frames[:20], 0.2, 0.7)
+    a2, b2, _ = block_estimate(frames[20:], 0.2, 0.7)
+    np.testing.assert_allclose(corrected[:20], frames[:20])  # the first block: identity (causal)
+    np.testing.assert_allclose(corrected[20:], (frames[20:] - b1) / a1, rtol=1e-4, atol=1e-5)
+    a, b = est.parameter_maps()
+    np.testing.assert_allclose(a, a2, rtol=1e-4)
+    np.testing.assert_allclose(b, b2, atol=1e-5)
+    assert np.abs(b2).max() > 0.05  # the offsets were estimated
+
+
+def test_unknown_or_unsupported_kernel_is_an_error(device):
+    est = StatisticalEstimator(1, 8, 8, device, block=4)
+    with pytest.raises(InputError, match="unknown statistical kernel 'x8': expected one of image, x4, pixels"):
+        est.kernel = "x8"
+    if wp.get_device(device).is_cuda:
+        with pytest.raises(InputError, match="statistical kernel 'image' runs on cpu only"):
+            est.kernel = "image"
+    assert KERNELS.default(wp.get_device("cpu"), 0, 99) == "image"
+    if wp.get_cuda_device_count():
+        assert KERNELS.default(wp.get_device("cuda:0"), 0, 100) == "x4"
+        assert KERNELS.default(wp.get_device("cuda:0"), 0, 99) == "pixels"
 
 
 def test_recovers_true_gain_and_offset_on_uniform_irradiance(device):
