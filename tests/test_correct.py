@@ -131,3 +131,54 @@ def test_statistical_method_through_the_driver(tmp_path, device, causal):
     else:  # ... or with its own estimate
         assert np.abs(first[:, :, 0] - y0).max() > 10.0
     assert all(np.isfinite(read_exr(str(out / f"frame_{k:06d}.exr"))[0]).all() for k in range(50))
+
+
+def read_sequence(folder, n):
+    return np.stack([read_exr(os.path.join(folder, f"frame_{k:06d}.exr"))[0][:, :, 0] for k in range(n)])
+
+
+def fixed_pattern(frames, truth):
+    """Spatial std of the time mean of ``frames - truth`` over the second
+    half (the pattern the correction left; its spatial mean removed)."""
+    residual = (frames.astype(np.float64) - truth)[len(truth) // 2:].mean(axis=0)
+    return float((residual - residual.mean()).std())
+
+
+def test_uint8_counts_end_to_end(tmp_path, device):
+    """uint8 frames: full scale 255 from the dtype, output in counts, the
+    same frames as 8-bit counts in uint16, finite, the FPN removed."""
+    sim = simulate_sequence(64, 32, 40, bits=8, seed=5)
+    runs = {}
+    for name, reader in (("u8", ArrayReader(sim.frames.astype(np.uint8), name="u8")),
+                         ("u16", ArrayReader(sim.frames, name="u16", bits=8))):
+        summary = correct_sequences([reader], str(tmp_path / name), device=device)
+        runs[name] = summary.sequences[0], read_sequence(tmp_path / name, 64)
+    info, frames = runs["u8"]
+    assert (info.full_scale, info.full_scale_source, info.pixel_type) == (255.0, "dtype", "half")
+    np.testing.assert_allclose(frames, runs["u16"][1], rtol=2.0**-10)
+    assert np.isfinite(frames).all()
+    assert abs(frames.mean() - sim.frames.mean()) < 1.0  # counts, not normalised units
+    truth = sim.scene.astype(np.float64) * 255
+    raw, corrected = fixed_pattern(sim.frames, truth), fixed_pattern(frames, truth)
+    assert raw > 10.0 and corrected < 0.3 * raw, (raw, corrected)  # measured 14.0 -> 3.1 counts
+    assert info.roughness_corrected < 0.5 * info.roughness_raw
+
+
+def test_bundled_sample_pattern_is_removed(tmp_path, device):
+    """The sample's known synthetic pattern (nuc_warp/sample.py): the default
+    correction removes most of it from the frames and recovers its offsets."""
+    from nuc_warp.sample import load_sample, sample_reader
+
+    sample = load_sample()
+    full_scale = float(2 ** int(sample["bits"]) - 1)
+    a, b = sample["pattern_gain"].astype(np.float64), sample["pattern_offset"].astype(np.float64)
+    counts = sample["frames"].astype(np.float64) / full_scale
+    truth = (counts - b) / a  # the real Lepton frames without the pattern (up to rounding)
+    correct_sequences([sample_reader()], str(tmp_path / "o"), device=device, units="normalized",
+                      pixel_type="float")
+    frames = read_sequence(tmp_path / "o", len(counts))
+    raw, corrected = fixed_pattern(counts, truth), fixed_pattern(frames, truth)
+    assert corrected < 0.5 * raw, (raw, corrected)  # measured 1.65e-3 -> 0.61e-3
+    maps, attrs = read_exr(str(tmp_path / "o" / "parameters.exr"))
+    offset = maps[:, :, attrs["channelnames"].index("offset")]
+    assert np.corrcoef(offset.ravel(), b.ravel())[0, 1] > 0.6  # measured 0.76

@@ -44,19 +44,22 @@ def test_pipeline_equals_the_simple_loop(tmp_path, device, method, cls, params):
             np.testing.assert_allclose(got, loop[:, k], rtol=1e-6, atol=1e-7)
 
 
-@pytest.mark.parametrize("params", [{}, {"gate": 0.01, "adaptive": True}])  # LMS; gated: state set on frame 0
-def test_graph_replayed_chunks_equal_per_frame_launches(tmp_path, device, params):
+@pytest.mark.parametrize("method,params", [("lms", {}), ("lms", {"gate": 0.01, "adaptive": True}),  # gated: state
+                                           ("rls", {"forgetting": 0.99}),  # set on frame 0
+                                           ("rls", {"forgetting": 0.99, "window": 11})])  # "rows", not "strips"
+def test_graph_replayed_chunks_equal_per_frame_launches(tmp_path, device, method, params):
     if not wp.get_device(device).is_cuda:
         pytest.skip("CUDA graphs")
     sims = sequences(1)
     outs = []
     for use_graphs in (True, False):
         folder = tmp_path / str(use_graphs)
-        correct_sequences([ArrayReader(sims[0].frames, name="s", bits=14)], str(folder), device=device,
-                          method_params=params, chunk_frames=8, pixel_type="float", units="normalized",
-                          use_graphs=use_graphs)
+        correct_sequences([ArrayReader(sims[0].frames, name="s", bits=14)], str(folder), method=method,
+                          device=device, method_params=params, chunk_frames=8, pixel_type="float",
+                          units="normalized", use_graphs=use_graphs)
         outs.append(read_frames(folder))
     np.testing.assert_allclose(outs[0], outs[1], rtol=1e-6, atol=1e-7)
+    assert np.abs(outs[0] - sims[0].frames / np.float32(2**14 - 1)).max() > 1e-3  # the correction acted
 
 
 def test_plan_reads_noncausal_blocks_twice():
@@ -82,16 +85,16 @@ def no_partial_files(folder):
     return names
 
 
-def test_reader_error_stops_the_run_without_a_partial_file(tmp_path):
+def test_reader_error_stops_the_run_without_a_partial_file(tmp_path, device):
     sim = sequences(1)[0]
     out = tmp_path / "o"
     with pytest.raises(OSError, match="disk went away"):
-        correct_sequences([FailingReader(sim.frames, name="s", bits=14)], str(out), device="cpu", chunk_frames=8)
+        correct_sequences([FailingReader(sim.frames, name="s", bits=14)], str(out), device=device, chunk_frames=8)
     names = no_partial_files(out)
     assert len(names) <= 16 and "parameters.exr" not in names
 
 
-def test_writer_error_stops_the_run_without_a_partial_file(tmp_path, monkeypatch):
+def test_writer_error_stops_the_run_without_a_partial_file(tmp_path, device, monkeypatch):
     import nuc_warp.exr as exr
 
     real = exr.write_exr
@@ -106,7 +109,7 @@ def test_writer_error_stops_the_run_without_a_partial_file(tmp_path, monkeypatch
     sim = sequences(1)[0]
     out = tmp_path / "o"
     with pytest.raises(OSError, match="no space left"):
-        correct_sequences([ArrayReader(sim.frames, name="s", bits=14)], str(out), device="cpu", chunk_frames=8,
+        correct_sequences([ArrayReader(sim.frames, name="s", bits=14)], str(out), device=device, chunk_frames=8,
                           writer_threads=2)
     names = no_partial_files(out)
     assert "frame_000010.exr" not in names and "parameters.exr" not in names
