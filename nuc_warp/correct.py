@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import os
 import re
+import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -112,6 +113,52 @@ def probe_output_folder(folder: str) -> None:
                 os.rmdir(d)
             except OSError:
                 pass
+
+
+COMPILE_NOTICE = "compiling kernels (first run only) ..."
+SLOW_LOAD_SECONDS = 2.0  # a load this long compiled something (when the cache could not be read)
+
+
+def kernel_modules(method: str) -> tuple:
+    """The Warp modules a run of ``method`` launches: the estimator's, the
+    roughness sums (metrics) and the pipeline's normalisation (parameters)."""
+    from .kernels import parameters, roughness
+
+    return tuple(dict.fromkeys(ESTIMATORS[method].kernel_modules + (roughness, parameters)))
+
+
+def in_kernel_cache(module, device) -> bool | None:
+    """Whether Warp has ``module`` compiled for ``device`` (loaded in this
+    process, or its binary in ``wp.config.kernel_cache_dir``); None when
+    this Warp's internals cannot tell (they are not a public API)."""
+    try:
+        from warp._src.context import _resolve_launch_block_dim
+
+        m = wp.get_module(module.__name__)
+        # the variant wp.load_module loads: a CPU launch's block_dim, else the module's
+        block_dim = _resolve_launch_block_dim(device, None if device.is_cpu else m.options["block_dim"])
+        if (device.context, block_dim) in m.execs:
+            return True
+        folder = os.path.join(wp.config.kernel_cache_dir, m.get_module_identifier(block_dim=block_dim))
+        return os.path.exists(os.path.join(folder, m._get_compile_output_name(device, block_dim=block_dim)))
+    except Exception:  # noqa: BLE001 - any change of Warp's internals: unsure
+        return None
+
+
+def load_kernels(modules, device, notice: bool = True) -> None:
+    """Load ``modules`` on ``device`` now (compiling what the kernel cache
+    lacks), so that a progress bar started afterwards times frames, not the
+    compiler. With ``notice``, say so on stderr first when some module is not
+    in the cache; if the cache cannot be read, only after a slow load."""
+    cached = [in_kernel_cache(m, device) for m in modules]
+    if notice and False in cached:
+        print(COMPILE_NOTICE, file=sys.stderr, flush=True)
+    start = time.perf_counter()
+    for module in modules:
+        wp.load_module(module, device=device)
+    seconds = time.perf_counter() - start
+    if notice and None in cached and False not in cached and seconds > SLOW_LOAD_SECONDS:
+        print(f"compiled kernels in {seconds:.0f} s (first run only)", file=sys.stderr, flush=True)
 
 
 def make_estimator(method: str, batch: int, height: int, width: int, device, **params):
@@ -320,6 +367,7 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         run_manifest.write_batch_manifest(outdir, readers, folders, "incomplete")
 
     summary = CorrectionSummary(method, str(device))
+    load_kernels(kernel_modules(method), device, notice=progress)
     bar = progress_bar(sum(r.num_frames for r in readers), progress)
     pool = ThreadPoolExecutor(writer_threads or max(2, os.cpu_count() or 1), thread_name_prefix="nuc-warp-writer")
     start = time.perf_counter()

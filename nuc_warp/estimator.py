@@ -59,6 +59,9 @@ class Estimator:
     # the window radius they compute (LMS, RLS: window // 2).
     variants = None
     radius = 0
+    # The Warp modules the estimator launches kernels of (the driver loads
+    # them before a run): subclasses add theirs.
+    kernel_modules: tuple = (parameter_kernels,)
 
     def __init__(self, batch: int, height: int, width: int, device=None, sample_every: int = 0):
         if batch < 1 or height < 1 or width < 1:

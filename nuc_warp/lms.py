@@ -8,6 +8,7 @@ import warp as wp
 from . import reference
 from .errors import InputError
 from .estimator import Estimator, strip_rows
+from .kernels import constraint as constraint_kernels
 from .kernels import lms as lms_kernels
 from .variants import Variant, VariantTable
 
@@ -148,6 +149,7 @@ class LMSEstimator(Estimator):
 
     method = "lms"
     variants = KERNELS
+    kernel_modules = Estimator.kernel_modules + (constraint_kernels, lms_kernels)
 
     def __init__(self, batch, height, width, device=None, *, step: float = 0.05, window: int = 3,
                  neighbourhood: str = "box", adaptive: bool = False, adaptive_scale: float | None = None,

@@ -7,6 +7,7 @@ import warp as wp
 
 from .errors import InputError
 from .estimator import Estimator, strip_rows
+from .kernels import constraint as constraint_kernels
 from .kernels import rls as rls_kernels
 from .variants import Variant, VariantTable
 
@@ -101,6 +102,7 @@ class RLSEstimator(Estimator):
 
     method = "rls"
     variants = KERNELS
+    kernel_modules = Estimator.kernel_modules + (constraint_kernels, rls_kernels)
     state_arrays = ("gain", "offset", "p11", "p12", "p22")
 
     def __init__(self, batch, height, width, device=None, *, forgetting: float = 0.995, delta: float = 1.0,

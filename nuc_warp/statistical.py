@@ -80,6 +80,7 @@ class StatisticalEstimator(Estimator):
 
     method = "statistical"
     variants = KERNELS
+    kernel_modules = Estimator.kernel_modules + (block_kernels,)
     state_arrays = ("gain", "offset", "detector_gain", "detector_offset", "shift", "mean", "m2", "estimated",
                     "invalid")
     state_scalars = ("frames_seen", "samples", "in_block", "t_min", "t_max")

@@ -60,3 +60,29 @@ def test_simulate_then_correct(tmp_path):
                          "--method", method, *extra, cwd=tmp_path)
         assert result.returncode == 0, result.stderr
         assert len(os.listdir(tmp_path / method)) == 22 and f"{method} on cpu" in result.stdout  # + run.json
+
+
+def test_cold_start_says_once_that_it_compiles(tmp_path):
+    """A kernel cache without one of the run's modules (a fresh cache, but for
+    the compile time of the others): the first run says it compiles before
+    the progress bar starts; the second finds everything cached."""
+    import shutil
+
+    import warp as wp
+
+    from nuc_warp.correct import COMPILE_NOTICE
+
+    cache = tmp_path / "cache"
+    target = cache / os.path.basename(wp.config.kernel_cache_dir)  # WARP_CACHE_PATH/<warp version>
+    shutil.copytree(wp.config.kernel_cache_dir, target, ignore=shutil.ignore_patterns("*kernels.roughness*"))
+    np.save(tmp_path / "in.npy", np.random.default_rng(0).integers(0, 4000, (4, 8, 12)).astype(np.uint16))
+    env = {**os.environ, "WARP_CACHE_PATH": str(cache)}
+    for run, expected in ((1, 1), (2, 0)):
+        result = subprocess.run([sys.executable, "-m", "nuc_warp", "correct", "in.npy", "--bits", "12", "-o",
+                                 f"o{run}", "--device", "cpu"], cwd=tmp_path, env=env, capture_output=True,
+                                text=True, timeout=300)
+        assert result.returncode == 0, result.stderr
+        assert result.stderr.count(COMPILE_NOTICE) == expected, result.stderr
+        if expected:  # before the bar's first line
+            assert result.stderr.index(COMPILE_NOTICE) < result.stderr.index("frame/s")
+    assert any("roughness" in name for name in os.listdir(target))  # compiled into the new cache
