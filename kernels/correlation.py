@@ -108,3 +108,43 @@ def correlations_from_moments(
     r1[p] = (sum_zz_lag[p] + wp.outer(s - z_last, e) + wp.outer(e, s) + (n - wp.float64(1.0)) * wp.outer(e, e)) / (
         n - wp.float64(1.0)
     )
+
+
+@wp.kernel
+def accumulate_statistical_noise(
+    gain: wp.array(dtype=wp.float32),
+    count: wp.float64,
+    t_min: wp.float64,
+    t_max: wp.float64,
+    noise_var: wp.float64,
+    sum_noise: wp.array(dtype=wp.mat22d),
+):
+    """Add one block's estimation-noise covariance of the statistical method's
+    (a^, b^) per pixel (first order in 1/L; derived in docs/model.md, held to a
+    Monte Carlo in tests/test_model.py); launch over N pixels.
+
+    Args:
+        gain: a^ of the block, float32 (N,) (it fixes the block variance
+            s^2 = a^2 D^2/12 + s_v^2, so it carries the pixel's own moments).
+        count: L, frames in the block.
+        t_min, t_max: the irradiance range, normalised units.
+        noise_var: read-noise variance s_v^2, normalised units^2.
+        sum_noise: float64 (N,), [[Var a, Cov], [Cov, Var b]] added to.
+    """
+    p = wp.tid()
+    a = wp.float64(gain[p])
+    if a <= wp.float64(0.0):
+        return
+    d = t_max - t_min
+    c = wp.float64(0.5) * (t_min + t_max)
+    d2 = d * d
+    su2 = a * a * d2 / wp.float64(12.0)  # the irradiance's share of the block variance
+    var_y = su2 + noise_var
+    # Var s^2 = (mu4 - sigma^4)/L + 2 sigma^4/(L(L - 1)), mu4 of uniform + Gaussian
+    var_s2 = (wp.float64(0.8) * su2 * su2 + wp.float64(4.0) * su2 * noise_var
+              + wp.float64(2.0) * noise_var * noise_var) / count \
+        + wp.float64(2.0) * var_y * var_y / (count * (count - wp.float64(1.0)))
+    var_a = wp.float64(36.0) * var_s2 / (d2 * d2 * a * a)  # delta method, da/ds^2 = 6/(D^2 a)
+    var_b = var_y / count + c * c * var_a
+    cov = -c * var_a
+    sum_noise[p] = sum_noise[p] + wp.mat22d(var_a, cov, cov, var_b)

@@ -61,25 +61,13 @@ def _open_input(args, path, full_scale=None):
                          full_scale=full_scale or args.full_scale)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="nuc-warp", description="Scene-based nonuniformity correction of IR sequences with Warp.")
-    parser.add_argument("--version", action="version", version=f"nuc-warp {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    c = sub.add_parser("correct", help="correct raw sequences and write EXR frames",
-                       description="Correct raw IR sequences; with no INPUT, the bundled Lepton sample.")
-    c.add_argument("inputs", nargs="*", metavar="INPUT",
-                   help=".npy, raw, multi-page TIFF, image glob/printf pattern or directory; sequences of the "
-                        "same shape run as one batch")
-    c.add_argument("-o", "--output", default="nuc_warp_out", help="output folder (default: nuc_warp_out)")
-    c.add_argument("--method", default="lms", choices=["lms", "rls", "statistical"],
-                   help="estimator (default: lms)")
-    c.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
-    c.add_argument("--window", type=int, help="LMS window (default 3) or RLS low-pass filter size (default 5), odd")
-    c.add_argument("--constraint", choices=["mean", "none"], default="mean",
+def _add_estimator_options(p, block_default: int):
+    """The estimators' options, one group for ``correct`` and ``model``."""
+    p.add_argument("--window", type=int, help="LMS window (default 3) or RLS low-pass filter size (default 5), odd")
+    p.add_argument("--constraint", choices=["mean", "none"], default="mean",
                    help="LMS/RLS: keep the mean gain at 1 and the mean offset at 0 per image (default mean; "
                         "none: the plain method, which drifts toward a flat image on long runs)")
-    lms = c.add_argument_group("LMS")
+    lms = p.add_argument_group("LMS")
     lms.add_argument("--lr", type=float, default=0.05,
                      help="step eta for normalised frames: in (0, 0.75) for the 3x3 box, (0, 0.5) for other "
                           "windows, the stable range (default 0.05)")
@@ -94,13 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     lms.add_argument("--gate", type=float, default=0.0, metavar="T",
                      help="gated LMS: update a pixel only when its value changed by more than T input counts "
                           "since its last update, so a static scene is not burned in (default 0: off)")
-    rls = c.add_argument_group("RLS")
+    rls = p.add_argument_group("RLS")
     rls.add_argument("--forgetting", type=float, default=0.995, help="forgetting factor lambda (default 0.995)")
     rls.add_argument("--delta", type=float, default=1.0, help="P0 = delta*I (default 1)")
     rls.add_argument("--filter", choices=["box", "gaussian"], default="box", help="low-pass filter (default box)")
     rls.add_argument("--sigma", type=float, help="Gaussian filter std, pixels (default window/6)")
-    st = c.add_argument_group("statistical")
-    st.add_argument("--block", type=int, default=64, help="frames per block L (default 64)")
+    st = p.add_argument_group("statistical")
+    st.add_argument("--block", type=int, default=block_default, help=f"frames per block L (default {block_default})")
     st.add_argument("--tmin", type=float, help="irradiance minimum, normalised units (default: estimated)")
     st.add_argument("--tmax", type=float, help="irradiance maximum, normalised units (default: estimated)")
     st.add_argument("--noise-var", type=float, default=0.0, help="read-noise variance, normalised units^2 (0)")
@@ -109,6 +97,23 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--smoothing", type=float, default=0.0, help="blend with the previous block, in [0, 1) (0)")
     st.add_argument("--noncausal", action="store_true",
                     help="correct each block with its own estimate (reads the input twice)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="nuc-warp", description="Scene-based nonuniformity correction of IR sequences with Warp.")
+    parser.add_argument("--version", action="version", version=f"nuc-warp {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    c = sub.add_parser("correct", help="correct raw sequences and write EXR frames",
+                       description="Correct raw IR sequences; with no INPUT, the bundled Lepton sample.")
+    c.add_argument("inputs", nargs="*", metavar="INPUT",
+                   help=".npy, raw, multi-page TIFF, image glob/printf pattern or directory; sequences of the "
+                        "same shape run as one batch")
+    c.add_argument("-o", "--output", default="nuc_warp_out", help="output folder (default: nuc_warp_out)")
+    c.add_argument("--method", default="lms", choices=["lms", "rls", "statistical"],
+                   help="estimator (default: lms)")
+    c.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
+    _add_estimator_options(c, block_default=64)
     c.add_argument("--chunk", type=int, default=32, help="frames per chunk (default 32)")
     pixels = c.add_mutually_exclusive_group()
     pixels.add_argument("--float", dest="pixel_type", action="store_const", const="float", default=None,
@@ -140,15 +145,15 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("input", nargs="?", metavar="INPUT")
     m.add_argument("-o", "--output", default="nuc_warp_model", help="output folder (default: nuc_warp_model)")
     m.add_argument("--methods", default="lms,rls,statistical", help="comma-separated (default: all three)")
-    m.add_argument("--estimator", choices=["centered", "raw"], default="centered",
-                   help="correlation estimator (default centered; raw = the paper's eq. 12/13)")
+    m.add_argument("--estimator", choices=["centered", "raw", "eiv"], default="centered",
+                   help="correlation estimator (default centered; raw = the paper's eq. 12/13; eiv = centered with "
+                        "the estimation noise removed from R(0), statistical method)")
     m.add_argument("--centre", choices=["population", "pixel"], default="population",
                    help="mean removed by the centered estimator (default population)")
     m.add_argument("--sample-every", type=int, default=1, help="LMS/RLS frames per parameter sample (default 1)")
-    m.add_argument("--block", type=int, default=16, help="statistical block length L (default 16)")
-    m.add_argument("--lr", type=float, default=0.05, help="LMS step (default 0.05)")
-    m.add_argument("--forgetting", type=float, default=0.995, help="RLS forgetting factor (default 0.995)")
-    m.add_argument("--truth", help="a simulate *_truth.npz: use its true scene as T(n) in the MSE")
+    _add_estimator_options(m, block_default=16)
+    m.add_argument("--truth", help="a simulate *_truth.npz: use its true scene as T(n) in the MSE (and its full "
+                                   "scale for the input)")
     m.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
     m.add_argument("--chunk", type=int, default=32, help="frames per chunk (default 32)")
     m.add_argument("--overwrite", action="store_true", help="replace an existing report")
@@ -161,10 +166,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=int, default=200)
     s.add_argument("--shape", nargs=2, type=int, default=(120, 160), metavar=("H", "W"))
     s.add_argument("--block", type=int, help="frames per block of constant gain/offset (default: all)")
-    s.add_argument("--phi", nargs=4, type=float, default=(0.9, 0.0, 0.0, 0.9), metavar=("A", "R", "D", "B"),
-                   help="transition matrix [[alpha, rho], [delta, beta]]")
-    s.add_argument("--gain-spread", type=float, default=0.05)
-    s.add_argument("--offset-spread", type=float, default=0.05)
+    s.add_argument("--phi", nargs=4, type=float, metavar=("A", "R", "D", "B"),
+                   help="transition matrix [[alpha, rho], [delta, beta]] of the drift between blocks (default "
+                        "0.9 0 0 0.9; needs --block)")
+    s.add_argument("--drive-std", nargs=2, type=float, metavar=("SA", "SB"),
+                   help="std of the drive W of a and b per block (default 0.005 0.005; needs --block)")
+    s.add_argument("--start", choices=["stationary", "spread"],
+                   help="first block's (a, b): drawn from the drift's stationary distribution (default with "
+                        "--block) or around the mean with --gain-spread/--offset-spread (default without)")
+    s.add_argument("--gain-spread", type=float, default=0.05, help="std of a over pixels with --start spread")
+    s.add_argument("--offset-spread", type=float, default=0.05,
+                   help="std of b over pixels with --start spread, normalised units")
     s.add_argument("--read-noise", type=float, default=0.001)
     s.add_argument("--bits", type=int, default=14)
     s.add_argument("--scene", choices=["texture", "uniform"], default="texture")
@@ -174,19 +186,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def method_parameters(args, full_scale: float | None = None) -> dict:
+def method_parameters(args, full_scale: float | None = None, method: str | None = None) -> dict:
     """The chosen estimator's keyword parameters from the parsed options.
     ``full_scale``: the inputs' counts per normalised unit; options in input
     counts (``--gate``, ``--adaptive-scale``) are divided by it, and a float
     flat field (``--noise-var-from``) is normalised with it, so that its
-    variance is in the same normalised units."""
-    if args.method == "lms":
+    variance is in the same normalised units. ``method``: default
+    ``args.method``."""
+    method = method or args.method
+    if method == "lms":
         counts = full_scale or 1.0
         scale = None if args.adaptive_scale is None else args.adaptive_scale / counts
         return {"step": args.lr, "window": 3 if args.window is None else args.window,
                 "neighbourhood": args.neighbourhood, "adaptive": args.adaptive, "adaptive_scale": scale,
                 "gate": args.gate / counts, "constraint": args.constraint}
-    if args.method == "rls":
+    if method == "rls":
         return {"forgetting": args.forgetting, "delta": args.delta,
                 "window": 5 if args.window is None else args.window, "filter": args.filter, "sigma": args.sigma,
                 "constraint": args.constraint}
@@ -240,24 +254,33 @@ def _run_correct(args) -> int:
 
 def _run_model(args) -> int:
     from .correct import probe_output_folder
-    from .report import markdown, report_targets, run_model, write_report
+    from .model import run_model
+    from .report import markdown, report_targets, write_report
     from .sample import sample_reader
 
-    if args.input:
-        reader = _open_input(args, args.input)
-    else:
-        reader = sample_reader()
-        print(f"no INPUT: modelling the bundled sample ({reader.name}, {reader.num_frames} frames)", file=sys.stderr)
-    scene = None
+    scene, truth_scale = None, None
     if args.truth:
         if not os.path.exists(args.truth):
             raise InputError(f"{args.truth}: no such file")
         with np.load(args.truth) as z:
-            scene = z["scene"]
+            if "scene" not in z.files or "full_scale" not in z.files:
+                raise InputError(f"{args.truth}: expected a simulate *_truth.npz with 'scene' and 'full_scale'")
+            scene, truth_scale = z["scene"], float(z["full_scale"])
+    if args.input:
+        given = args.full_scale or (float(2**args.bits - 1) if args.bits else None)
+        if truth_scale is not None and given is not None and abs(given - truth_scale) > 1e-9 * truth_scale:
+            raise InputError(f"{args.truth} was simulated with full scale {truth_scale:g}, but --bits/--full-scale "
+                             f"give {given:g}")
+        reader = _open_input(args, args.input, None if given else truth_scale)
+    else:
+        if truth_scale is not None:
+            raise InputError("--truth needs the INPUT it was simulated with")
+        reader = sample_reader()
+        print(f"no INPUT: modelling the bundled sample ({reader.name}, {reader.num_frames} frames)", file=sys.stderr)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     report_targets(args.output, methods, args.overwrite)  # refuse before the run, not after it
     probe_output_folder(args.output)
-    params = {"lms": {"step": args.lr}, "rls": {"forgetting": args.forgetting}, "statistical": {"block": args.block}}
+    params = {m: method_parameters(args, reader.full_scale, m) for m in methods if m in ("lms", "rls", "statistical")}
     report = run_model(reader, methods=methods, estimator=args.estimator, centre=args.centre, device=args.device,
                        sample_every=args.sample_every, method_params=params, scene=scene, chunk_frames=args.chunk,
                        progress=not args.quiet)
@@ -276,13 +299,19 @@ def _run_simulate(args) -> int:
     for path in (args.output, truth_path):
         if os.path.exists(path) and not args.overwrite:
             raise InputError(f"{path} exists already: pass --overwrite to replace it")
-    a, r, d, b = args.phi
+    if args.block is None and (args.phi is not None or args.drive_std is not None):
+        raise InputError("--phi and --drive-std describe the drift between blocks: give --block too (e.g. "
+                         "--block 100; without it the sequence is one block and nothing drifts)")
+    a, r, d, b = args.phi or (0.9, 0.0, 0.0, 0.9)
     sim = simulate_sequence(args.frames, args.shape[0], args.shape[1], block_length=args.block,
-                            phi=((a, r), (d, b)), gain_spread=args.gain_spread, offset_spread=args.offset_spread,
-                            read_noise=args.read_noise, bits=args.bits, scene=args.scene, seed=args.seed)
+                            phi=((a, r), (d, b)), drive_std=tuple(args.drive_std or (0.005, 0.005)),
+                            gain_spread=args.gain_spread, offset_spread=args.offset_spread,
+                            read_noise=args.read_noise, bits=args.bits, scene=args.scene, seed=args.seed,
+                            start=args.start)
     np.save(args.output, sim.frames)
     np.savez_compressed(truth_path, scene=sim.scene, gain=sim.gain, offset=sim.offset, phi=sim.phi,
-                        block_length=sim.block_length, full_scale=sim.full_scale)
+                        block_length=sim.block_length, full_scale=sim.full_scale,
+                        drive_std=np.asarray(sim.drive_std), read_noise=args.read_noise)
     print(f"wrote {args.output} {sim.frames.shape} {sim.frames.dtype} and {truth_path}")
     return 0
 

@@ -246,10 +246,13 @@ def collect_history(estimator: Estimator) -> list:
 
     Returns the list it fills with (a, b) NumPy float32 (B, H, W) pairs; for
     small data and tests (the model code accumulates on the device instead).
+    Each sample is a copy: on the CPU ``numpy()`` is a view of the estimator's
+    buffer, which the next sample overwrites.
     """
     history = []
     shape = (estimator.batch, estimator.height, estimator.width)
-    estimator.observers.append(lambda k, a, b: history.append((a.numpy().reshape(shape), b.numpy().reshape(shape))))
+    estimator.observers.append(lambda k, a, b: history.append((a.numpy().reshape(shape).copy(),
+                                                               b.numpy().reshape(shape).copy())))
     return history
 
 

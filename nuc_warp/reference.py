@@ -148,3 +148,40 @@ def mean_constraint(gain, offset):
         g[n] += np.float32(1.0 - g[n].astype(np.float64).mean())
         o[n] -= np.float32(o[n].astype(np.float64).mean())
     return g, o
+
+
+def block_prediction_sums(frames, gain, offset, gain_prev, offset_prev, phi, diagonal, centre, irradiance=None):
+    """The per-block prediction error sums of kernels/prediction.py, directly
+    from the frames: (sum e^2 generalized, diagonal, identity, sum y, sum y^2).
+
+    frames (n, N) raw Y; gain, offset X^_k and gain_prev, offset_prev X^_{k-1}
+    (N,); irradiance (n, N) the true T, or None for T = (Y - b^_k) / a^_k.
+    """
+    y = frames.astype(np.float64)
+    a, b = gain.astype(np.float64), offset.astype(np.float64)
+    t = (y - b) / a if irradiance is None else irradiance.astype(np.float64)
+    x = np.stack([gain_prev, offset_prev]).astype(np.float64)
+    m = np.asarray(centre, dtype=np.float64)[:, None]
+    priors = [m + np.asarray(phi) @ (x - m), m + np.asarray(diagonal)[:, None] * (x - m), x]
+    sse = [float(((y - p[0] * t - p[1]) ** 2).sum()) for p in priors]
+    return np.array(sse + [float(y.sum()), float((y * y).sum())])
+
+
+def statistical_noise_covariance(a, block, t_min, t_max, noise_var):
+    """Estimation-noise covariance of the statistical method's (a^, b^) from
+    one block of L frames, float64 (..., 2, 2). With s_u^2 = a^2 D^2/12,
+    s^2 = s_u^2 + s_v^2, D = Tmax - Tmin, c = (Tmin + Tmax)/2:
+
+    Var s^2 = (0.8 s_u^4 + 4 s_u^2 s_v^2 + 2 s_v^4)/L + 2 s^4/(L(L - 1)),
+    Var a^ = 36 Var s^2 / (D^4 a^2)   (= (a^2/5 + 12 s_v^2/D^2 + 72 s_v^4/(a^2 D^4))/L + O(1/L^2)),
+    Var b^ = s^2/L + c^2 Var a^,  Cov(a^, b^) = -c Var a^   (docs/model.md)."""
+    a = np.asarray(a, dtype=np.float64)
+    d, c = t_max - t_min, 0.5 * (t_min + t_max)
+    su2 = a * a * d * d / 12
+    var_y = su2 + noise_var
+    var_s2 = (0.8 * su2**2 + 4 * su2 * noise_var + 2 * noise_var**2) / block + 2 * var_y**2 / (block * (block - 1))
+    var_a = 36 * var_s2 / (d**4 * a * a)
+    var_b = var_y / block + c * c * var_a
+    out = np.empty(a.shape + (2, 2))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = var_a, -c * var_a, -c * var_a, var_b
+    return out

@@ -66,19 +66,42 @@ def texture(height: int, width: int, rng: np.random.Generator, smoothness: float
     return (field / max(field.max(), 1e-12)).astype(np.float32)
 
 
+def stationary_covariance(phi, g12: float = 0.0, drive_std=(0.01, 0.01)) -> np.ndarray:
+    """Sigma = E[(X - mu)(X - mu)'] of the stationary model: the solution of
+    Sigma = Phi Sigma Phi' + G diag(drive_std^2) G' (needs spectral radius < 1)."""
+    phi = np.asarray(phi, dtype=np.float64)
+    if np.abs(np.linalg.eigvals(phi)).max() >= 1.0:
+        raise InputError(f"phi {phi.tolist()} has a spectral radius >= 1: the drift has no stationary distribution "
+                         f"(use start='spread')")
+    g = np.array([[1.0, g12], [0.0, 1.0]])
+    q = g @ np.diag(np.square(drive_std)) @ g.T
+    sigma = np.linalg.solve(np.eye(4) - np.kron(phi, phi), q.ravel()).reshape(2, 2)
+    return 0.5 * (sigma + sigma.T)
+
+
 def gauss_markov_parameters(num_blocks: int, height: int, width: int, rng: np.random.Generator, *,
                             phi=((0.9, 0.0), (0.0, 0.9)), g12: float = 0.0, drive_std=(0.01, 0.01),
-                            mean=(1.0, 0.05), spread=(0.05, 0.05)) -> tuple:
+                            mean=(1.0, 0.05), spread=(0.05, 0.05), start: str = "stationary") -> tuple:
     """Per-pixel (a, b) for ``num_blocks`` blocks, float64 (K, H, W) each.
 
-    The first block is drawn around ``mean`` with std ``spread``; later blocks
-    follow the Gauss-Markov recursion of the module docstring.
+    ``start="stationary"``: the first block X_0 - mu is drawn from the model's
+    stationary distribution N(0, Sigma) (``stationary_covariance``), so every
+    block has the same statistics; ``"spread"``: around ``mean`` with std
+    ``spread`` (a transient toward Sigma follows when they differ). Later
+    blocks follow the Gauss-Markov recursion of the module docstring.
     """
     phi = np.asarray(phi, dtype=np.float64)
     if phi.shape != (2, 2):
         raise InputError(f"phi must be 2x2, got shape {phi.shape}")
+    if start not in ("stationary", "spread"):
+        raise InputError(f"start must be 'stationary' or 'spread', got '{start}'")
     g = np.array([[1.0, g12], [0.0, 1.0]])
-    dev = np.stack([rng.normal(0.0, spread[0], (height, width)), rng.normal(0.0, spread[1], (height, width))])
+    if start == "stationary":
+        w, v = np.linalg.eigh(stationary_covariance(phi, g12, drive_std))
+        root = v * np.sqrt(np.clip(w, 0.0, None))  # root @ root' = Sigma (Sigma may be singular)
+        dev = np.einsum("ij,jhw->ihw", root, rng.standard_normal((2, height, width)))
+    else:
+        dev = np.stack([rng.normal(0.0, spread[0], (height, width)), rng.normal(0.0, spread[1], (height, width))])
     out = np.empty((num_blocks, 2, height, width))
     for k in range(num_blocks):
         out[k] = dev
@@ -92,7 +115,7 @@ def simulate_sequence(num_frames: int = 200, height: int = 64, width: int = 80, 
                       mean=(1.0, 0.05), gain_spread: float = 0.05, offset_spread: float = 0.05,
                       read_noise: float = 0.001, bits: int | None = 14, scene="texture",
                       scene_range=(0.2, 0.7), velocity=(0.7, 1.0), jitter: float = 0.5,
-                      smoothness: float = 3.0, seed: int = 0) -> SimulatedSequence:
+                      smoothness: float = 3.0, seed: int = 0, start: str | None = None) -> SimulatedSequence:
     """Simulate a raw sequence.
 
     Args:
@@ -100,7 +123,12 @@ def simulate_sequence(num_frames: int = 200, height: int = 64, width: int = 80, 
         block_length: frames per block of constant (a, b) (default: all).
         phi, g12, drive_std, mean: the drift model (module docstring).
         gain_spread, offset_spread: std of a and b over pixels in the first
-            block (offset in normalised units, i.e. a fraction of full scale).
+            block with ``start="spread"`` (offset in normalised units, i.e. a
+            fraction of full scale).
+        start: the first block's (a, b) (``gauss_markov_parameters``): default
+            ``"stationary"`` when there is more than one block (drift), and
+            ``"spread"`` for a single block (no drift: the spreads are the
+            fixed pattern).
         read_noise: std of the additive read noise v, normalised units.
         bits: quantise to ``bits``-bit counts (uint16, bits <= 16); None keeps
             float32 normalised frames.
@@ -124,8 +152,10 @@ def simulate_sequence(num_frames: int = 200, height: int = 64, width: int = 80, 
     num_blocks = -(-num_frames // block_length)
     tmin, tmax = scene_range
     scene_frames = _scene(scene, num_frames, height, width, rng, tmin, tmax, velocity, jitter, smoothness)
+    if start is None:
+        start = "stationary" if num_blocks > 1 else "spread"
     gain, offset = gauss_markov_parameters(num_blocks, height, width, rng, phi=phi, g12=g12, drive_std=drive_std,
-                                           mean=mean, spread=(gain_spread, offset_spread))
+                                           mean=mean, spread=(gain_spread, offset_spread), start=start)
     blocks = np.arange(num_frames) // block_length
     y = gain[blocks] * scene_frames + offset[blocks] + rng.normal(0.0, read_noise, scene_frames.shape)
     full_scale = 1.0

@@ -84,6 +84,7 @@ class StatisticalEstimator(Estimator):
         self.invalid = wp.zeros(n, dtype=wp.int32, device=dev)
         self.invalid_counts = []
         self.in_block = 0
+        self.last_block_frames = 0
         # the accumulation kernel (kernels/block_stats.py): "image" on the CPU
         # (one thread per image, vectorised C++ loops); on CUDA "x4" (4 pixels
         # per thread, 16-byte loads) when B*H*W % 4 == 0, else "pixels"
@@ -170,6 +171,7 @@ class StatisticalEstimator(Estimator):
                   outputs=[self.detector_gain, self.detector_offset, self.gain, self.offset, self.estimated,
                            self.invalid], device=self.device)
         self.invalid_counts.append(self.invalid.numpy().reshape(self.batch, -1).sum(axis=1))
+        self.last_block_frames = int(n)  # L of the sample being notified (the last block may be shorter)
         self.in_block = 0
         self._notify()
 

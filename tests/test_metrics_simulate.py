@@ -5,7 +5,7 @@ import pytest
 import warp as wp
 
 from nuc_warp.metrics import fit_to_scene, psnr, roughness, roughness_from_sums, roughness_numpy
-from nuc_warp.simulate import simulate_sequence
+from nuc_warp.simulate import gauss_markov_parameters, stationary_covariance, simulate_sequence
 
 
 @pytest.mark.parametrize("kernel", ["sum_roughness_rows", "sum_roughness_rows_cpu"])
@@ -46,7 +46,28 @@ def test_simulated_frames_follow_the_detector_model():
     for t in (0, 15, 29):
         a, b = sim.truth_at(t)
         np.testing.assert_allclose(sim.frames[t], a * sim.scene[t] + b, rtol=1e-5, atol=1e-6)
-    assert 0.04 < sim.gain[0].std() < 0.06 and 0.04 < sim.offset[0].std() < 0.06
+    # several blocks: the first is drawn from the drift's stationary distribution,
+    # std 0.005 / sqrt(1 - 0.9^2) = 0.0115 for phi = 0.9 I
+    assert 0.0105 < sim.gain[0].std() < 0.0125 and 0.0105 < sim.offset[0].std() < 0.0125
+    spread = simulate_sequence(30, 20, 24, block_length=10, read_noise=0.0, bits=None, seed=3, start="spread")
+    assert 0.04 < spread.gain[0].std() < 0.06 and 0.04 < spread.offset[0].std() < 0.06
+    one = simulate_sequence(30, 20, 24, read_noise=0.0, bits=None, seed=3)  # one block: the spreads
+    assert 0.04 < one.gain[0].std() < 0.06 and 0.04 < one.offset[0].std() < 0.06
+
+
+def test_stationary_start_gives_unbiased_yule_walker():
+    """The issue's Phi: from a stationary start, Yule-Walker on the true
+    history recovers it within the sampling error (the old start around a
+    spread of 0.05 gave [[0.924, -0.306], [0.102, 0.820]])."""
+    phi = np.array([[0.9, -0.3], [0.1, 0.8]])
+    sigma = stationary_covariance(phi, 0.0, (0.005, 0.005))
+    np.testing.assert_allclose(sigma, phi @ sigma @ phi.T + 0.005**2 * np.eye(2), atol=1e-15)
+    a, b = gauss_markov_parameters(30, 48, 64, np.random.default_rng(0), phi=phi, drive_std=(0.005, 0.005))
+    x = np.stack([a - 1.0, b - 0.05], axis=1).reshape(30, 2, -1)
+    r0 = np.einsum("kin,kjn->ij", x, x) / x[:, 0].size
+    r1 = np.einsum("kin,kjn->ij", x[:-1], x[1:]) / x[:-1, 0].size
+    np.testing.assert_allclose(r1.T @ np.linalg.inv(r0), phi, atol=0.01)
+    np.testing.assert_allclose(r0, sigma, rtol=0.05, atol=2e-6)
 
 
 def test_simulated_drift_follows_phi():

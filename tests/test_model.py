@@ -8,6 +8,7 @@ import pytest
 import warp as wp
 
 from nuc_warp import StatisticalEstimator
+from nuc_warp.errors import InputError
 from nuc_warp.estimator import to_device_frames
 from nuc_warp.model import FLAGS, CorrelationAccumulator, fit_model, fit_transition, reconstruct_q
 from nuc_warp.simulate import gauss_markov_parameters, simulate_sequence
@@ -174,3 +175,124 @@ def test_model_cli_report(tmp_path):
     again = subprocess.run([sys.executable, "-m", "nuc_warp", "model", "sim.npy", "-o", "rep", "--quiet"],
                            cwd=tmp_path, capture_output=True, text=True)
     assert again.returncode == 2 and "exists already" in again.stderr
+
+
+def test_prediction_kernels_match_numpy(device, rng):
+    """Block moments and the three predictors' error sums vs NumPy, with T
+    from the truth and from the block's own estimate; the moments are reset."""
+    from nuc_warp.kernels import prediction as kp
+    from nuc_warp.reference import block_prediction_sums
+
+    h, w, n = 5, 6, 7
+    npix = h * w
+    y = rng.uniform(0.2, 0.8, (n, npix)).astype(np.float32)
+    truth = rng.uniform(0.1, 0.9, (n, npix)).astype(np.float32)
+    a, b = rng.uniform(0.8, 1.2, npix).astype(np.float32), rng.normal(0, 0.05, npix).astype(np.float32)
+    a0, b0 = rng.uniform(0.8, 1.2, npix).astype(np.float32), rng.normal(0, 0.05, npix).astype(np.float32)
+    phi, diagonal, centre = np.array([[0.7, 0.2], [-0.1, 0.5]]), np.array([0.8, 0.6]), np.array([1.0, 0.02])
+    arr = lambda v: wp.array(v, dtype=wp.float32, device=device)  # noqa: E731
+    for use_truth in (1, 0):
+        moments = wp.zeros((npix, kp.NUM_MOMENTS), dtype=wp.float64, device=device)
+        sums = wp.zeros((h, kp.NUM_SUMS), dtype=wp.float64, device=device)
+        for t in range(n):
+            wp.launch(kp.accumulate_block_moments, npix, inputs=[arr(y[t]), arr(truth[t]), use_truth],
+                      outputs=[moments], device=device)
+        wp.launch(kp.sum_block_prediction_error, h,
+                  inputs=[moments, float(n), use_truth, w, arr(a), arr(b), arr(a0), arr(b0),
+                          wp.mat22d(*phi.ravel()), wp.vec2d(*diagonal), wp.vec2d(*centre)], outputs=[sums],
+                  device=device)
+        ref = block_prediction_sums(y, a, b, a0, b0, phi, np.diag(diagonal).diagonal(), centre,
+                                    truth if use_truth else None)
+        np.testing.assert_allclose(sums.numpy().sum(axis=0), ref, rtol=1e-9)
+        assert (moments.numpy() == 0).all()
+        assert ref[0] != ref[1] != ref[2]
+
+
+def _drift_sim(block, blocks, shape, phi, drive, seed, start=None):
+    return simulate_sequence(block * blocks, *shape, block_length=block, phi=phi, drive_std=drive,
+                             mean=(1.0, 0.05), read_noise=0.001, bits=14, scene="uniform", scene_range=(0.2, 0.7),
+                             seed=seed, start=start)
+
+
+def test_prediction_mse_ranks_the_models(device):
+    """A full Phi, little estimation noise: with the truth, generalized <
+    diagonal < identity; without it (T from each block's own estimate)
+    persistence does not score 0 and the ranking holds too."""
+    from nuc_warp.io import ArrayReader
+    from nuc_warp.model import run_model
+
+    phi = [[0.6, 0.35], [-0.35, 0.6]]
+    sim = _drift_sim(400, 24, (12, 16), phi, (0.03, 0.01), seed=4)
+    reader = ArrayReader(sim.frames, bits=14)
+    params = {"statistical": {"block": 400, "t_min": 0.2, "t_max": 0.7, "noise_var": 1e-6}}
+    for scene in (sim.scene, None):
+        rep = run_model(reader, methods=["statistical"], device=device, method_params=params, scene=scene,
+                        chunk_frames=400)
+        r = rep["methods"]["statistical"]
+        mse = r["mse"]
+        assert r["predicted_frames"] == 23 * 400
+        assert 0 < mse["generalized"] < 0.9 * mse["diagonal"] < 0.9 * mse["identity"], mse
+        assert mse["identity"] > 1e-6
+    assert rep["irradiance"] == "own block estimate"
+
+
+def test_statistical_noise_covariance_against_monte_carlo(device):
+    """Var a^, Var b^, Cov(a^, b^) of one block over 20 000 pixels with the
+    same (a, b) vs the formula (read noise large enough that its terms matter)."""
+    from nuc_warp.model import statistical_noise
+    from nuc_warp.reference import statistical_noise_covariance
+
+    rng = np.random.default_rng(3)
+    n_pix, block, a, b, sv = 20000, 100, 1.2, 0.1, 0.05
+    t = rng.uniform(0.2, 0.7, (block, 1, n_pix))
+    y = (a * t + b + rng.normal(0, sv, t.shape)).astype(np.float32)
+    est = StatisticalEstimator(1, 1, n_pix, device, block=block, t_min=0.2, t_max=0.7, noise_var=sv**2)
+    est.process(to_device_frames(y, device))
+    ah, bh = est.detector_gain.numpy().astype(np.float64), est.detector_offset.numpy().astype(np.float64)
+    mc = np.cov(np.stack([ah, bh]))
+    formula = statistical_noise(ah, block, 0.2, 0.7, sv**2, device).mean(axis=0)
+    np.testing.assert_allclose(formula, mc, rtol=0.05)
+    np.testing.assert_allclose(formula, statistical_noise_covariance(ah, block, 0.2, 0.7, sv**2).mean(axis=0),
+                               rtol=1e-6)
+    without_read_noise = statistical_noise_covariance(a, block, 0.2, 0.7, 0.0)
+    assert abs(without_read_noise[0, 0] / mc[0, 0] - 1) > 0.2  # the read-noise terms matter here
+
+
+def test_eiv_recovers_phi_where_centered_is_attenuated(device):
+    """The statistical history's noise about equals its signal: centred
+    Yule-Walker is off by > 0.1, eiv within 0.03."""
+    phi = np.array([[0.9, -0.3], [0.1, 0.8]])
+    block = 200
+    sim = _drift_sim(block, 30, (48, 64), phi, (0.01, 0.01), seed=7)
+    est = StatisticalEstimator(1, 48, 64, device, block=block, t_min=0.2, t_max=0.7, noise_var=1e-6)
+    acc = CorrelationAccumulator(est.num_pixels, device)
+    from nuc_warp.model import StatisticalNoise
+
+    noise = StatisticalNoise(est)
+    est.observers += [acc.observer, noise.observer]
+    for s in range(0, sim.frames.shape[0], 1000):
+        est.process(to_device_frames(sim.frames[s:s + 1000] / sim.full_scale, device))
+    centered = fit_model(acc, "centered", noise=noise)
+    eiv = fit_model(acc, "eiv", noise=noise)
+    assert np.abs(centered["array"]["phi"] - phi).max() > 0.1
+    np.testing.assert_allclose(eiv["array"]["phi"], phi, atol=0.03)
+    assert 0.5 < centered["noise_ratio"][0] < 3 and centered["noise_ratio"] == eiv["noise_ratio"]
+    with pytest.raises(InputError, match="eiv"):
+        fit_model(acc, "eiv")
+
+
+def test_collect_history_keeps_every_sample(device):
+    from nuc_warp.estimator import collect_history
+
+    sim = simulate_sequence(40, 8, 12, block_length=10, bits=None, scene="uniform", seed=2)
+    est = StatisticalEstimator(1, 8, 12, device, block=10, t_min=0.2, t_max=0.7)
+    history = collect_history(est)
+    expected = []
+    for s in range(0, 40, 10):
+        est.process(to_device_frames(sim.frames[s:s + 10], device))
+        expected.append(tuple(m.copy() for m in est.parameter_maps()))  # numpy() views the live buffer
+    assert len(history) == 4
+    for (a, b), (ea, eb) in zip(history, expected):
+        np.testing.assert_array_equal(a, ea)
+        np.testing.assert_array_equal(b, eb)
+    assert not np.array_equal(history[0][0], history[-1][0])
