@@ -156,7 +156,7 @@ def test_model_cli_report(tmp_path):
     result = subprocess.run([sys.executable, "-m", "nuc_warp", "simulate", "sim.npy", "--frames", "60", "--shape",
                              "24", "32"], cwd=tmp_path, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
-    result = subprocess.run([sys.executable, "-m", "nuc_warp", "model", "sim.npy", "--bits", "14", "--truth",
+    result = subprocess.run([sys.executable, "-m", "nuc_warp", "model", "sim.npy", "--truth",
                              "sim_truth.npz", "--block", "10", "-o", "rep", "--quiet", "--device", "cpu"],
                             cwd=tmp_path, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
@@ -169,9 +169,12 @@ def test_model_cli_report(tmp_path):
         phi = np.array(r["phi"])
         assert r["abs_det"] == pytest.approx(abs(np.linalg.det(phi)), rel=1e-9)
         assert r["spectral_radius"] == pytest.approx(np.abs(np.linalg.eigvals(phi)).max(), rel=1e-9)
-        assert r["mse"]["generalized"] > 0 and 0 < r["nmse"]["generalized"] < 10
+        assert r["mse"]["generalized"] > 0 and 0 < r["nmse"]["generalized"] < 10  # 14-bit scale from the truth
+        assert set(r["mse"]) == set(r["nmse"]) == {"generalized", "diagonal", "identity"}
     assert report["methods"]["statistical"]["samples"] == 6
-    assert "| lms |" in open(tmp_path / "rep" / "report.md").read()
+    assert report["full_scale"] == 16383 and report["irradiance"] == "truth"
+    text = open(tmp_path / "rep" / "report.md").read()
+    assert "| lms |" in text and "a and b are defined for T uniform in" in text
     again = subprocess.run([sys.executable, "-m", "nuc_warp", "model", "sim.npy", "-o", "rep", "--quiet"],
                            cwd=tmp_path, capture_output=True, text=True)
     assert again.returncode == 2 and "exists already" in again.stderr
@@ -296,3 +299,25 @@ def test_collect_history_keeps_every_sample(device):
         np.testing.assert_array_equal(a, ea)
         np.testing.assert_array_equal(b, eb)
     assert not np.array_equal(history[0][0], history[-1][0])
+
+
+def test_model_takes_every_estimator_option_and_checks_the_truths_scale(tmp_path):
+    from nuc_warp.cli import build_parser, main, method_parameters
+
+    args = build_parser().parse_args(["model", "--tmin", "0.2", "--tmax", "0.7", "--noise-var", "1e-6", "--smoothing",
+                                      "0.1", "--noncausal", "--window", "5", "--neighbourhood", "cross", "--adaptive",
+                                      "--delta", "2", "--filter", "gaussian", "--sigma", "1.5", "--gate", "14",
+                                      "--constraint", "none", "--estimator", "eiv"])
+    assert method_parameters(args, 14.0, "statistical") == {"block": 16, "t_min": 0.2, "t_max": 0.7,
+                                                             "noise_var": 1e-6, "smoothing": 0.1, "causal": False}
+    lms = method_parameters(args, 14.0, "lms")
+    assert lms["neighbourhood"] == "cross" and lms["adaptive"] and lms["gate"] == 1.0 and lms["window"] == 5
+    rls = method_parameters(args, 14.0, "rls")
+    assert rls["filter"] == "gaussian" and rls["sigma"] == 1.5 and rls["delta"] == 2 and rls["constraint"] == "none"
+    sim, truth = str(tmp_path / "s.npy"), str(tmp_path / "s_truth.npz")
+    assert main(["simulate", sim, "--frames", "8", "--shape", "8", "8", "--bits", "14"]) == 0
+    assert main(["model", sim, "--truth", truth, "--bits", "16", "-o", str(tmp_path / "r"), "--quiet"]) == 2
+    assert not os.path.exists(tmp_path / "r")
+    # --phi or --drive-std without --block: one block, nothing would drift
+    assert main(["simulate", str(tmp_path / "p.npy"), "--phi", "0.9", "0", "0", "0.9"]) == 2
+    assert main(["simulate", str(tmp_path / "p.npy"), "--drive-std", "0.01", "0.01"]) == 2
