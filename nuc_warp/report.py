@@ -39,6 +39,7 @@ def write_report(report: dict, outdir: str, overwrite: bool = False) -> list:
     targets = report_targets(outdir, report["methods"], overwrite)
     os.makedirs(outdir, exist_ok=True)
     public = {k: v for k, v in report.items() if not k.startswith("_")}
+    public["units"] = units_text(public)
     _atomic_text(targets[0], json.dumps(public, indent=2) + "\n")
     _atomic_text(targets[1], markdown(public))
     h, w = report["height"], report["width"]

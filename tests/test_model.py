@@ -172,7 +172,7 @@ def test_model_cli_report(tmp_path):
         assert r["mse"]["generalized"] > 0 and 0 < r["nmse"]["generalized"] < 10  # 14-bit scale from the truth
         assert set(r["mse"]) == set(r["nmse"]) == {"generalized", "diagonal", "identity"}
     assert report["methods"]["statistical"]["samples"] == 6
-    assert report["full_scale"] == 16383 and report["irradiance"] == "truth"
+    assert report["full_scale"] == 16383 and report["irradiance"] == "truth" and "16383" in report["units"]
     text = open(tmp_path / "rep" / "report.md").read()
     assert "| lms |" in text and "a and b are defined for T uniform in" in text
     again = subprocess.run([sys.executable, "-m", "nuc_warp", "model", "sim.npy", "-o", "rep", "--quiet"],
