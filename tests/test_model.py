@@ -204,7 +204,7 @@ def test_prediction_kernels_match_numpy(device, rng):
                   inputs=[moments, float(n), use_truth, w, arr(a), arr(b), arr(a0), arr(b0),
                           wp.mat22d(*phi.ravel()), wp.vec2d(*diagonal), wp.vec2d(*centre)], outputs=[sums],
                   device=device)
-        ref = block_prediction_sums(y, a, b, a0, b0, phi, np.diag(diagonal).diagonal(), centre,
+        ref = block_prediction_sums(y, a, b, a0, b0, phi, diagonal, centre,
                                     truth if use_truth else None)
         np.testing.assert_allclose(sums.numpy().sum(axis=0), ref, rtol=1e-9)
         assert (moments.numpy() == 0).all()
