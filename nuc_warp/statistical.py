@@ -118,6 +118,7 @@ class StatisticalEstimator(Estimator):
         self.invalid = wp.zeros(n, dtype=wp.int32, device=dev)
         self.invalid_counts = []
         self.in_block = 0
+        self.last_block_frames = 0
         self.kernel = KERNELS.default(self.device, 0, n)  # the accumulation's variant (``KERNELS``)
 
     @property
@@ -196,6 +197,7 @@ class StatisticalEstimator(Estimator):
                   outputs=[self.detector_gain, self.detector_offset, self.gain, self.offset, self.estimated,
                            self.invalid], device=self.device)
         self.invalid_counts.append(self.invalid.numpy().reshape(self.batch, -1).sum(axis=1))
+        self.last_block_frames = int(n)  # L of the sample being notified (the last block may be shorter)
         self.in_block = 0
         self._notify()
 
