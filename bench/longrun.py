@@ -1,7 +1,8 @@
 """Long-run behaviour of LMS and RLS: does the correction drift toward the
 trivial solution (g -> 0, o -> local mean)?
 
-    python bench/longrun.py [--method lms rls] [--size T H W ...] [--constraint mean none] [--json OUT]
+    python bench/longrun.py [--method lms rls] [--size T H W ...] [--constraint mean none] [--prior 4 0]
+                            [--json OUT]
 
 Each case corrects a panned-texture simulation with fixed FPN
 (``simulate.PannedSequence``) with the method's default parameters, chunk by
@@ -49,10 +50,13 @@ def marks(num_frames: int) -> list:
 
 
 def long_run(method: str, num_frames: int, height: int, width: int, device="cpu", constraint=None,
-             seed: int = 0) -> dict:
-    """Run ``method`` over a ``PannedSequence`` and measure it at ``marks``."""
+             seed: int = 0, prior=None) -> dict:
+    """Run ``method`` over a ``PannedSequence`` and measure it at ``marks``
+    (``prior``: RLS's stabilised-forgetting weight, None its default)."""
     seq = PannedSequence(num_frames, height, width, seed=seed)
     params = {} if constraint is None else {"constraint": constraint}
+    if prior is not None:
+        params["prior"] = prior
     est = ESTIMATORS[method](1, height, width, device, **params)
     rows = []
     at = marks(num_frames)
@@ -83,6 +87,8 @@ def main(argv=None):
     p.add_argument("--size", nargs=3, type=int, action="append", metavar=("T", "H", "W"),
                    help="frames, height, width (default: 20000 48 64 and 100000 32 32)")
     p.add_argument("--constraint", nargs="+", default=[None], help="constraint values to compare")
+    p.add_argument("--prior", nargs="+", type=float, default=[None],
+                   help="RLS prior weights to compare (0: the plain forgetting)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
@@ -91,10 +97,12 @@ def main(argv=None):
     results = []
     for t, h, w in sizes:
         for method in args.method:
-            for c in args.constraint:
-                r = long_run(method, t, h, w, args.device, c)
+            priors = args.prior if method == "rls" else [None]
+            for c, prior in ((c, prior) for c in args.constraint for prior in priors):
+                r = long_run(method, t, h, w, args.device, c, prior=prior)
                 results.append(r)
-                print(f"{method} {t}x{h}x{w} constraint={r['parameters'].get('constraint')} "
+                extra = f" prior={r['parameters']['prior']:g}" if method == "rls" else ""
+                print(f"{method} {t}x{h}x{w} constraint={r['parameters'].get('constraint')}{extra} "
                       f"({r['seconds']:.1f} s on {r['device']})")
                 for m in r["marks"]:
                     print(f"  frame {m['frame']:>6}: mean a {m['mean_a']:.4f}  mean g {m['mean_g']:.4f}  "

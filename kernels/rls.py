@@ -8,6 +8,25 @@ the column pass fused):
     Pphi = P phi,   den = lambda + phi' P phi,   k = Pphi / den
     e = d - theta' phi,   theta <- theta + k e,   P <- (P - k phi' P) / lambda
 
+then the stabilised forgetting (Kulhavy, Automatica 23, 1987; Kulhavy and
+Zarrop, Int. J. Control 58, 1993): forgetting relaxes the information toward
+that of a prior theta0 = [1, 0], R0 = mu*I, instead of toward nothing. In
+information form R = P^-1 the step is R <- lambda R + phi phi' + (1 - lambda) R0,
+R theta <- lambda R theta + phi d + (1 - lambda) R0 theta0; after the plain
+step above that is, with c = (1 - lambda) mu (the ``prior`` argument):
+
+    P <- (P^-1 + c I)^-1 = [[p11 + c det, p12], [p12, p22 + c det]] / (1 + c tr + c^2 det)
+    theta <- theta + c P (theta0 - theta)
+
+(det, tr of P before; the closed form needs no inverse of P.) Why: the
+desired image is a low-pass of the corrected frame, so a smooth pattern in
+the offsets leaves e unchanged and nothing in the data removes it, while each
+step (and the mean constraint's correction of the drift toward g -> 0) adds to
+it: with mu = 0 (the plain method) the smooth part of the residual offsets
+grows like a random walk and the PSNR falls by ~8 dB over 20 000 frames
+(bench/longrun.py). The prior gives those directions a restoring force; it
+also keeps R >= mu*I, i.e. P <= I/mu: no covariance wind-up while mu > 0.
+
 P is symmetric; it is stored as 3 floats per pixel (p11, p12, p22).
 """
 
@@ -51,6 +70,7 @@ def update_rls(
     weights: wp.array(dtype=wp.float32),
     radius: int,
     forgetting: float,
+    prior: float,
     p_min: float,
     p_max: float,
     gain: wp.array(dtype=wp.float32),
@@ -68,6 +88,8 @@ def update_rls(
             (B*H*W,); the column pass of the separable filter is fused here.
         height, width, weights, radius: image size and the 1D filter taps.
         forgetting: lambda in (0, 1].
+        prior: c = (1 - lambda) * mu >= 0 of the stabilised forgetting (the
+            module docstring); 0 gives the plain exponential forgetting.
         p_min, p_max: bounds of the diagonal of P (see the guard below).
         gain, offset, p11, p12, p22: the state, float32 (B*H*W,) each,
             updated in place (a pixel's update reads only its own state).
@@ -100,10 +122,23 @@ def update_rls(
     # [p_min, p_max] and |p12| < sqrt(p11*p22), so P stays positive definite
     # and bounded; on exciting data the bounds are never reached.
     inv_lambda = 1.0 / forgetting
-    n11 = wp.clamp((a11 - q1 * q1 / den) * inv_lambda, p_min, p_max)
-    n22 = wp.clamp((a22 - q2 * q2 / den) * inv_lambda, p_min, p_max)
+    n11 = (a11 - q1 * q1 / den) * inv_lambda
+    n12 = (a12 - q1 * q2 / den) * inv_lambda
+    n22 = (a22 - q2 * q2 / den) * inv_lambda
+    # stabilised forgetting: P <- (P^-1 + c I)^-1, theta pulled toward [1, 0]
+    cdet = prior * wp.max(n11 * n22 - n12 * n12, 0.0)
+    inv_s = 1.0 / (1.0 + prior * (n11 + n22) + prior * cdet)
+    n11 = (n11 + cdet) * inv_s
+    n12 = n12 * inv_s
+    n22 = (n22 + cdet) * inv_s
+    dg = prior * (1.0 - g)
+    do = prior * (0.0 - o)
+    g = g + n11 * dg + n12 * do
+    o = o + n12 * dg + n22 * do
+    n11 = wp.clamp(n11, p_min, p_max)
+    n22 = wp.clamp(n22, p_min, p_max)
     bound = wp.sqrt(n11 * n22) * 0.999999
-    n12 = wp.clamp((a12 - q1 * q2 / den) * inv_lambda, -bound, bound)
+    n12 = wp.clamp(n12, -bound, bound)
 
     gain[p] = g
     offset[p] = o
@@ -126,11 +161,21 @@ RLS_PIXEL_CPP = r"""
         g += q1 * inv_den * e;
         o += q2 * inv_den * e;
         float n11 = (a11 - q1 * q1 * inv_den) * inv_lambda;
+        float n12 = (a12 - q1 * q2 * inv_den) * inv_lambda;
         float n22 = (a22 - q2 * q2 * inv_den) * inv_lambda;
+        // stabilised forgetting: P <- (P^-1 + c I)^-1, theta pulled toward [1, 0]
+        const float det = n11 * n22 - n12 * n12;
+        const float cdet = prior * (det > 0.0f ? det : 0.0f);
+        const float inv_s = 1.0f / (1.0f + prior * (n11 + n22) + prior * cdet);
+        n11 = (n11 + cdet) * inv_s;
+        n12 = n12 * inv_s;
+        n22 = (n22 + cdet) * inv_s;
+        const float dg = prior * (1.0f - g), d_o = prior * (0.0f - o);
+        g += n11 * dg + n12 * d_o;
+        o += n12 * dg + n22 * d_o;
         n11 = n11 < p_min ? p_min : (n11 > p_max ? p_max : n11);
         n22 = n22 < p_min ? p_min : (n22 > p_max ? p_max : n22);
         const float bound = sqrtf(n11 * n22) * 0.999999f;
-        float n12 = (a12 - q1 * q2 * inv_den) * inv_lambda;
         n12 = n12 < -bound ? -bound : (n12 > bound ? bound : n12);
         a11 = n11;
         a12 = n12;
@@ -211,6 +256,7 @@ def rls_image_cpp(
     weights: wp.array(dtype=wp.float32),
     radius: int,
     forgetting: float,
+    prior: float,
     p_min: float,
     p_max: float,
     image: int,
@@ -234,6 +280,7 @@ def update_rls_image(
     weights: wp.array(dtype=wp.float32),
     radius: int,
     forgetting: float,
+    prior: float,
     p_min: float,
     p_max: float,
     scratch: wp.array(dtype=wp.float32),
@@ -250,8 +297,8 @@ def update_rls_image(
     float32 (B*H*W,); other arguments as in ``update_rls``; ``corrected``
     receives x = g*y + o before the update."""
     image = wp.tid()
-    rls_image_cpp(frames, frame_offset, height, width, weights, radius, forgetting, p_min, p_max, image, scratch,
-                  rows, corrected, gain, offset, p11, p12, p22)
+    rls_image_cpp(frames, frame_offset, height, width, weights, radius, forgetting, prior, p_min, p_max, image,
+                  scratch, rows, corrected, gain, offset, p11, p12, p22)
 
 
 # The CUDA path: the whole step in one launch, 4 columns x ``rows_per_thread``
@@ -380,6 +427,7 @@ def rls_strips_cpp(
     weights: wp.array(dtype=wp.float32),
     radius: int,
     forgetting: float,
+    prior: float,
     p_min: float,
     p_max: float,
     rows_per_thread: int,
@@ -404,6 +452,7 @@ def update_rls_strips(
     weights: wp.array(dtype=wp.float32),
     radius: int,
     forgetting: float,
+    prior: float,
     p_min: float,
     p_max: float,
     rows_per_thread: int,
@@ -422,5 +471,5 @@ def update_rls_strips(
     gain_in, offset_in -> gain_out, offset_out: g, o before and after the step
     (separate buffers); p11, p12, p22 updated in place; ``corrected`` receives
     x = g*y + o before the update. Other arguments as in ``update_rls``."""
-    rls_strips_cpp(frames, frame_offset, gain_in, offset_in, height, width, weights, radius, forgetting, p_min,
-                   p_max, rows_per_thread, wp.tid(), gain_out, offset_out, p11, p12, p22, corrected)
+    rls_strips_cpp(frames, frame_offset, gain_in, offset_in, height, width, weights, radius, forgetting, prior,
+                   p_min, p_max, rows_per_thread, wp.tid(), gain_out, offset_out, p11, p12, p22, corrected)

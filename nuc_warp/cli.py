@@ -97,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     rls = c.add_argument_group("RLS")
     rls.add_argument("--forgetting", type=float, default=0.995, help="forgetting factor lambda (default 0.995)")
     rls.add_argument("--delta", type=float, default=1.0, help="P0 = delta*I (default 1)")
+    rls.add_argument("--prior", type=float, default=4.0, metavar="MU",
+                     help="weight mu of the prior g = 1, o = 0 that the stabilised forgetting relaxes to, which "
+                          "holds the quality over long runs (default 4; 0: the plain RLS)")
     rls.add_argument("--filter", choices=["box", "gaussian"], default="box", help="low-pass filter (default box)")
     rls.add_argument("--sigma", type=float, help="Gaussian filter std, pixels (default window/6)")
     st = c.add_argument_group("statistical")
@@ -187,7 +190,7 @@ def method_parameters(args, full_scale: float | None = None) -> dict:
                 "neighbourhood": args.neighbourhood, "adaptive": args.adaptive, "adaptive_scale": scale,
                 "gate": args.gate / counts, "constraint": args.constraint}
     if args.method == "rls":
-        return {"forgetting": args.forgetting, "delta": args.delta,
+        return {"forgetting": args.forgetting, "delta": args.delta, "prior": args.prior,
                 "window": 5 if args.window is None else args.window, "filter": args.filter, "sigma": args.sigma,
                 "constraint": args.constraint}
     noise_var = args.noise_var

@@ -109,9 +109,10 @@ def lowpass(image, taps):
     return along(along(image, 2), 1)
 
 
-def rls_step(y, state, taps, forgetting, p_min, p_max):
+def rls_step(y, state, taps, forgetting, p_min, p_max, prior=0.0):
     """One RLS step (kernels/rls.py). ``state`` = (g, o, p11, p12, p22),
-    returned updated, with the corrected frame: (state', x)."""
+    returned updated, with the corrected frame: (state', x). ``prior``:
+    c = (1 - lambda) * mu of the stabilised forgetting (0: plain forgetting)."""
     g, o, p11, p12, p22 = state
     x = g * y + o
     d = lowpass(x, taps)
@@ -121,10 +122,19 @@ def rls_step(y, state, taps, forgetting, p_min, p_max):
     e = d - x
     g = g + q1 / den * e
     o = o + q2 / den * e
-    n11 = np.clip((p11 - q1 * q1 / den) / forgetting, p_min, p_max)
-    n22 = np.clip((p22 - q2 * q2 / den) / forgetting, p_min, p_max)
+    n11 = (p11 - q1 * q1 / den) / forgetting
+    n12 = (p12 - q1 * q2 / den) / forgetting
+    n22 = (p22 - q2 * q2 / den) / forgetting
+    c = np.asarray(prior, dtype=y.dtype)
+    cdet = c * np.maximum(n11 * n22 - n12 * n12, 0)  # P <- (P^-1 + c I)^-1, closed form
+    s = 1 + c * (n11 + n22) + c * cdet
+    n11, n12, n22 = (n11 + cdet) / s, n12 / s, (n22 + cdet) / s
+    dg, do = c * (1 - g), c * (0 - o)  # theta <- theta + c P (theta0 - theta)
+    g, o = g + n11 * dg + n12 * do, o + n12 * dg + n22 * do
+    n11 = np.clip(n11, p_min, p_max)
+    n22 = np.clip(n22, p_min, p_max)
     bound = np.sqrt(n11 * n22) * 0.999999
-    n12 = np.clip((p12 - q1 * q2 / den) / forgetting, -bound, bound)
+    n12 = np.clip(n12, -bound, bound)
     return (g, o, n11, n12, n22), x
 
 

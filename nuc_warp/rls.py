@@ -30,12 +30,18 @@ def filter_taps(window: int, kind: str = "box", sigma: float | None = None) -> n
 
 class RLSEstimator(Estimator):
     """Per-pixel 2-tap RLS on theta = [g, o], phi = [y, 1], desired d = the
-    low-pass filtered corrected frame; theta0 = [1, 0], P0 = delta*I.
+    low-pass filtered corrected frame; theta0 = [1, 0], P0 = delta*I; the
+    forgetting is stabilised toward the prior theta0 (kernels/rls.py).
 
     Args:
         batch, height, width, device, sample_every: see ``Estimator``.
         forgetting: lambda in (0, 1].
         delta: P0 = delta * I (> 0).
+        prior: mu >= 0, the information R0 = mu*I of the prior theta0 = [1, 0]
+            that the stabilised forgetting relaxes to (kernels/rls.py); 0 runs
+            the plain exponential forgetting of Torres et al. The default 4 is
+            about the information a panned scene gives g in one memory length
+            1/(1 - lambda); it holds the PSNR over long runs (bench/longrun.py).
         window: odd size >= 3 of the low-pass filter (k x k, separable).
         filter: ``box`` or ``gaussian``; ``sigma`` the Gaussian's std, pixels.
         p_bounds: (min, max) of P's diagonal (the guard in kernels/rls.py);
@@ -56,21 +62,24 @@ class RLSEstimator(Estimator):
     state_arrays = ("gain", "offset", "p11", "p12", "p22")
 
     def __init__(self, batch, height, width, device=None, *, forgetting: float = 0.995, delta: float = 1.0,
-                 window: int = 5, filter: str = "box", sigma: float | None = None, p_bounds=None,
-                 constraint: str = "mean", sample_every: int = 0):
+                 window: int = 5, filter: str = "box", sigma: float | None = None, prior: float = 4.0,
+                 p_bounds=None, constraint: str = "mean", sample_every: int = 0):
         super().__init__(batch, height, width, device, sample_every)
         self.set_constraint(constraint)
         if not 0 < forgetting <= 1:
             raise InputError(f"forgetting factor must be in (0, 1], got {forgetting}")
         if not delta > 0:
             raise InputError(f"delta must be > 0, got {delta}")
+        if not prior >= 0:
+            raise InputError(f"prior weight must be >= 0, got {prior}")
         if window < 3:  # d = the frame itself: the error is 0 and g, o never move
             raise InputError(f"RLS window must be an odd size >= 3 (a window of 1 filters nothing, so the "
                              f"correction stays the identity), got {window}")
         if window > min(height, width):
             raise InputError(f"RLS window {window} is larger than the {height}x{width} frame")
         taps = filter_taps(window, filter, sigma)
-        self.forgetting, self.delta = float(forgetting), float(delta)
+        self.forgetting, self.delta, self.prior = float(forgetting), float(delta), float(prior)
+        self.prior_step = (1.0 - self.forgetting) * self.prior  # c of the kernels
         self.window, self.filter, self.sigma = int(window), filter, sigma
         self.p_min, self.p_max = p_bounds or (1e-9, max(1e4, 10 * self.delta))
         n, dev = self.num_pixels, self.device
@@ -89,8 +98,8 @@ class RLSEstimator(Estimator):
 
     @property
     def parameters(self) -> dict:
-        return {"forgetting": self.forgetting, "delta": self.delta, "window": self.window, "filter": self.filter,
-                "sigma": self.sigma, "constraint": self.constraint}
+        return {"forgetting": self.forgetting, "delta": self.delta, "prior": self.prior, "window": self.window,
+                "filter": self.filter, "sigma": self.sigma, "constraint": self.constraint}
 
     def graph_safe(self, num_frames):
         if self.observers or self.sample_every or not self.constraint_fits(num_frames):
@@ -108,13 +117,13 @@ class RLSEstimator(Estimator):
         if kernel == "image":
             wp.launch(rls_kernels.update_rls_image, self.batch,
                       inputs=[frames, frame_offset, self.height, self.width, self.taps, r, self.forgetting,
-                              self.p_min, self.p_max, self._scratch, self._rows],
+                              self.prior_step, self.p_min, self.p_max, self._scratch, self._rows],
                       outputs=[corrected, *state], device=dev)
         elif kernel == "strips":
             k = self.rows_per_thread
             wp.launch(rls_kernels.update_rls_strips, self.batch * (-(-self.height // k)) * (self.width // 4),
                       inputs=[frames, frame_offset, self.gain, self.offset, self.height, self.width, self.taps, r,
-                              self.forgetting, self.p_min, self.p_max, k],
+                              self.forgetting, self.prior_step, self.p_min, self.p_max, k],
                       outputs=[self._gain_next, self._offset_next, self.p11, self.p12, self.p22, corrected],
                       device=dev)
             self.gain, self._gain_next = self._gain_next, self.gain
@@ -125,7 +134,7 @@ class RLSEstimator(Estimator):
                       outputs=[corrected, self._rows], device=dev)
             wp.launch(rls_kernels.update_rls, self.num_pixels,
                       inputs=[frames, frame_offset, self._rows, self.height, self.width, self.taps, r,
-                              self.forgetting, self.p_min, self.p_max],
+                              self.forgetting, self.prior_step, self.p_min, self.p_max],
                       outputs=state, device=dev)
 
 

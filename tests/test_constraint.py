@@ -61,7 +61,7 @@ def test_constrained_estimator_matches_numpy(device, rng, method):
             g, o, x = lms_step(frames[t], state[0], state[1], np.float32(0.2))
             state = (g, o, *state[2:])
         else:
-            state, x = rls_step(frames[t], state, taps, np.float32(0.98), est.p_min, est.p_max)
+            state, x = rls_step(frames[t], state, taps, np.float32(0.98), est.p_min, est.p_max, est.prior_step)
         if (t + 1) % CONSTRAINT_EVERY == 0:
             state = (*mean_constraint(state[0], state[1]), *state[2:])
         xs.append(x)

@@ -50,7 +50,7 @@ def check_against_reference(device, rng, kernel, window, kind, shape, rows_per_t
     state = (ones, zeros, 2.0 * ones, zeros, 2.0 * ones)
     xs = []
     for t in range(n):
-        state, x = rls_step(frames[t], state, taps, np.float32(0.98), est.p_min, est.p_max)
+        state, x = rls_step(frames[t], state, taps, np.float32(0.98), est.p_min, est.p_max, est.prior_step)
         xs.append(x)
     xs = np.stack(xs)
     assert np.abs(corrected - xs).max() / np.abs(xs).max() <= 1e-5
@@ -68,17 +68,24 @@ def test_lowpass_reference_is_the_renormalised_2d_filter(rng):
     assert got[0, 3, 3] == pytest.approx(image[0, 2:5, 2:5].mean())
 
 
-def test_p_stays_positive_definite_and_bounded_on_a_static_scene(device):
-    """lambda = 0.9 on 600 identical frames: unguarded, P would grow as 0.9^-600."""
+@pytest.mark.parametrize("prior", [0.0, 4.0])
+def test_p_stays_positive_definite_and_bounded_on_a_static_scene(device, prior):
+    """lambda = 0.9 on 600 identical frames: unguarded and with the plain
+    forgetting (prior 0), P would grow as 0.9^-600 and the guard holds it at
+    p_max; the stabilised forgetting holds it below R0^-1 = I/mu by itself."""
     frame = np.linspace(0.2, 0.8, 12 * 16, dtype=np.float32).reshape(1, 12, 16)
-    est = RLSEstimator(1, 12, 16, device, forgetting=0.9, delta=1.0, window=3)
+    est = RLSEstimator(1, 12, 16, device, forgetting=0.9, delta=1.0, window=3, prior=prior)
     frames = to_device_frames(np.repeat(frame[None], 600, axis=0), device)
     corrected = est.process(frames).numpy()
     g, o, p11, p12, p22 = state_of(est, (12, 16))
     assert np.isfinite(corrected).all() and np.isfinite(g).all() and np.isfinite(o).all()
     assert p11.max() <= est.p_max and p22.max() <= est.p_max
     assert (p11 * p22 - p12 * p12 > 0).all()
-    assert p11.max() == pytest.approx(est.p_max)  # the bound was reached: the guard was exercised
+    if prior == 0:
+        assert p11.max() == pytest.approx(est.p_max)  # the bound was reached: the guard was exercised
+    else:
+        # R -> phi phi'/(1 - lambda) + mu I: along the unexcited direction P -> 1/mu, far below p_max
+        assert 0.5 / prior < max(p11.max(), p22.max()) <= 1.0 / prior
 
 
 def test_rls_removes_fixed_pattern_noise_on_a_moving_scene(device):
@@ -96,7 +103,7 @@ def test_rls_removes_fixed_pattern_noise_on_a_moving_scene(device):
 def test_bad_rls_parameters():
     from nuc_warp import InputError
 
-    for kw in ({"forgetting": 0.0}, {"forgetting": 1.5}, {"delta": -1.0}, {"window": 4}, {"filter": "median"},
+    for kw in ({"forgetting": 0.0}, {"prior": -1.0}, {"forgetting": 1.5}, {"delta": -1.0}, {"window": 4}, {"filter": "median"},
                {"window": 99}):
         with pytest.raises(InputError):
             RLSEstimator(1, 32, 32, "cpu", **kw)
