@@ -76,9 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimator (default: lms)")
     c.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
     c.add_argument("--window", type=int, help="LMS window (default 3) or RLS low-pass filter size (default 5), odd")
-    c.add_argument("--constraint", choices=["mean", "none"], default="mean",
-                   help="LMS/RLS: keep the mean gain at 1 and the mean offset at 0 per image (default mean; "
-                        "none: the plain method, which drifts toward a flat image on long runs)")
+    c.add_argument("--constraint", choices=["mean", "none"],
+                   help="LMS/RLS: keep the mean gain at 1 and the mean offset at 0 per image (default: mean for "
+                        "LMS, none for RLS, whose --prior holds it; none with LMS, or with RLS --prior 0: the plain "
+                        "method, which drifts toward a flat image on long runs)")
     lms = c.add_argument_group("LMS")
     lms.add_argument("--lr", type=float, default=0.05,
                      help="step eta for normalised frames: in (0, 0.75) for the 3x3 box, (0, 0.5) for other "
@@ -188,11 +189,11 @@ def method_parameters(args, full_scale: float | None = None) -> dict:
         scale = None if args.adaptive_scale is None else args.adaptive_scale / counts
         return {"step": args.lr, "window": 3 if args.window is None else args.window,
                 "neighbourhood": args.neighbourhood, "adaptive": args.adaptive, "adaptive_scale": scale,
-                "gate": args.gate / counts, "constraint": args.constraint}
+                "gate": args.gate / counts, "constraint": args.constraint or "mean"}
     if args.method == "rls":
         return {"forgetting": args.forgetting, "delta": args.delta, "prior": args.prior,
                 "window": 5 if args.window is None else args.window, "filter": args.filter, "sigma": args.sigma,
-                "constraint": args.constraint}
+                "constraint": args.constraint or "none"}
     noise_var = args.noise_var
     if args.noise_var_from:
         from .statistical import temporal_noise_variance

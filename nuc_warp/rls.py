@@ -41,14 +41,18 @@ class RLSEstimator(Estimator):
             that the stabilised forgetting relaxes to (kernels/rls.py); 0 runs
             the plain exponential forgetting of Torres et al. The default 4 is
             about the information a panned scene gives g in one memory length
-            1/(1 - lambda); it holds the PSNR over long runs (bench/longrun.py).
+            1/(1 - lambda): it holds mean(g) near 1 (0.97 on bench/longrun.py)
+            and the PSNR over long runs by itself, per pixel.
         window: odd size >= 3 of the low-pass filter (k x k, separable).
         filter: ``box`` or ``gaussian``; ``sigma`` the Gaussian's std, pixels.
         p_bounds: (min, max) of P's diagonal (the guard in kernels/rls.py);
             default (1e-9, max(1e4, 10*delta)).
-        constraint: ``mean`` (default: keep mean(g) = 1, mean(o) = 0 per image,
-            which stops the collapse toward g -> 0) or ``none`` (the plain
-            method); see ``Estimator.set_constraint``.
+        constraint: ``none`` (default) or ``mean`` (also keep mean(g) = 1,
+            mean(o) = 0 per image, ``Estimator.set_constraint``). The prior
+            already stops RLS's collapse toward g -> 0; the mean shift on top
+            of it costs ~4 dB of PSNR (bench/longrun.py: its uniform gain
+            shift, balanced by the update, leaves scene-dependent offsets).
+            ``prior=0, constraint="none"`` is the plain method.
 
     Attributes:
         gain, offset: g, o, wp.array float32 (B*H*W,).
@@ -63,7 +67,7 @@ class RLSEstimator(Estimator):
 
     def __init__(self, batch, height, width, device=None, *, forgetting: float = 0.995, delta: float = 1.0,
                  window: int = 5, filter: str = "box", sigma: float | None = None, prior: float = 4.0,
-                 p_bounds=None, constraint: str = "mean", sample_every: int = 0):
+                 p_bounds=None, constraint: str = "none", sample_every: int = 0):
         super().__init__(batch, height, width, device, sample_every)
         self.set_constraint(constraint)
         if not 0 < forgetting <= 1:

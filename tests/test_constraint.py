@@ -50,7 +50,7 @@ def test_constrained_estimator_matches_numpy(device, rng, method):
     n, b, h, w = 2 * CONSTRAINT_EVERY + 3, 2, 9, 12
     frames = rng.uniform(0.1, 0.9, (n, b, h, w)).astype(np.float32)
     params = {"step": 0.2} if method == "lms" else {"forgetting": 0.98}
-    est = ESTIMATORS[method](b, h, w, device, **params)
+    est = ESTIMATORS[method](b, h, w, device, constraint="mean", **params)
     out = est.process(to_device_frames(frames, device)).numpy().reshape(n, b, h, w)
     ones, zeros = np.ones((b, h, w), np.float32), np.zeros((b, h, w), np.float32)
     state = (ones, zeros, ones, zeros, ones)
@@ -72,15 +72,19 @@ def test_constrained_estimator_matches_numpy(device, rng, method):
     plain = ESTIMATORS[method](b, h, w, device, constraint="none", **params)
     plain.process(to_device_frames(frames, device))
     assert np.abs(plain.gain.numpy() - est.gain.numpy()).max() > 1e-4
-    chunked = ESTIMATORS[method](b, h, w, device, **params)
+    chunked = ESTIMATORS[method](b, h, w, device, constraint="mean", **params)
     parts = [chunked.process(to_device_frames(frames[s:e], device)).numpy() for s, e in ((0, 5), (5, 6), (6, n))]
     np.testing.assert_allclose(np.concatenate(parts).reshape(out.shape), out, rtol=1e-6, atol=1e-6)
 
 
 def test_constraint_option(device):
-    est = RLSEstimator(1, 8, 8, device)
+    est = LMSEstimator(1, 8, 8, device)
     assert est.parameters["constraint"] == "mean"
     assert LMSEstimator(1, 8, 8, device, constraint="none").parameters["constraint"] == "none"
+    # RLS: the stabilised forgetting holds it by default (kernels/rls.py); the mean shift is an option
+    assert RLSEstimator(1, 8, 8, device).parameters["constraint"] == "none"
+    assert RLSEstimator(1, 8, 8, device).parameters["prior"] == 4.0
+    assert RLSEstimator(1, 8, 8, device, constraint="mean").parameters["constraint"] == "mean"
     with pytest.raises(InputError, match="constraint"):
         LMSEstimator(1, 8, 8, device, constraint="median")
     # a CUDA graph of a chunk must see the constraint at the same frames every time
@@ -108,13 +112,14 @@ def figures(corrected, scene):
     return np.mean([psnr(x, t) for x, t in pairs]), np.mean([x.std() / t.std() for x, t in pairs])
 
 
-def long_run(method, num_frames, device, constraint="mean", chunk=10_000):
+def long_run(method, num_frames, device, chunk=10_000, **params):
     """(PSNR, contrast, mean detector gain a = 1/g) over WINDOW frames from
     frame 1000 and over the last WINDOW frames of the first ``num_frames`` of
-    ``panned()`` (mean(g) itself is what the constraint pins: no test)."""
+    ``panned()``, the method's defaults updated with ``params`` (mean(g)
+    itself is what the mean constraint pins: no test)."""
     seq, frames = panned()
     height, width = LONG[1:]
-    est = ESTIMATORS[method](1, height, width, device, constraint=constraint)
+    est = ESTIMATORS[method](1, height, width, device, **params)
     marks, at = {}, (1000, num_frames - WINDOW)
     for start in range(0, num_frames, chunk):
         stop = min(start + chunk, num_frames)
@@ -127,19 +132,29 @@ def long_run(method, num_frames, device, constraint="mean", chunk=10_000):
 
 @pytest.mark.parametrize("method", sorted(ESTIMATORS))
 def test_long_run_keeps_gain_contrast_and_psnr(device, method):
+    """The defaults: LMS with the mean constraint, RLS with the stabilised forgetting."""
     (psnr0, contrast0, gain0), (psnr1, contrast1, gain1) = long_run(method, LONG[0], device)
     assert abs(gain1 / gain0 - 1) <= 0.02
     assert 0.8 <= contrast1 / contrast0 <= 1.25
-    # RLS falls short of the 0.5 dB aim: the constraint stops its collapse (plain RLS loses ~16 dB here),
-    # not the slow loss of its low-pass target on a moving scene (README, Methods; bench/longrun.py)
-    tolerance = 0.5 if method == "lms" else 6.0
-    assert psnr1 >= psnr0 - tolerance, f"PSNR {psnr0:.2f} dB at frame 1000, {psnr1:.2f} dB at the end"
+    assert psnr1 >= psnr0 - 0.5, f"PSNR {psnr0:.2f} dB at frame 1000, {psnr1:.2f} dB at the end"
+
+
+def test_rls_mean_constraint_alone_loses_psnr(device):
+    """RLS with the plain forgetting (prior 0) and the mean constraint, the
+    remedy before the prior: mean(g) is held, but the smooth part of the
+    offsets, which the low-pass target cannot see, wanders and the PSNR falls
+    (~8 dB over 20 000 frames of 48x64, bench/longrun.py)."""
+    (psnr0, _, _), (psnr1, _, _) = long_run("rls", 20_000, device, constraint="mean", prior=0.0)
+    assert psnr1 < psnr0 - 1.0, (psnr0, psnr1)  # measured on CPU: 31.6 -> 30.3 dB (16x16 has few smooth modes)
+    (_, _, _), (psnr_prior, _, _) = long_run("rls", 20_000, device)
+    assert psnr_prior > psnr1 + 5.0, (psnr1, psnr_prior)  # 40.9 dB
 
 
 @pytest.mark.parametrize("method", sorted(ESTIMATORS))
 def test_plain_method_drifts(device, method):
-    """Without the constraint the same run drifts toward g -> 0."""
-    (psnr0, contrast0, gain0), (psnr1, contrast1, gain1) = long_run(method, 20_000, device, constraint="none")
+    """Without the constraint (RLS: nor the prior) the same run drifts toward g -> 0."""
+    plain = {"constraint": "none"} if method == "lms" else {"constraint": "none", "prior": 0.0}
+    (psnr0, contrast0, gain0), (psnr1, contrast1, gain1) = long_run(method, 20_000, device, **plain)
     assert gain1 / gain0 > 1.1  # a = 1/g grows as g -> 0
     assert contrast1 / contrast0 < 0.8
     if method == "rls":
