@@ -184,7 +184,7 @@ class RLSCase(Case):
         self.est.step(self.frames, 0, self.corrected)
 
     def numpy_step(self):
-        rls_step(self.y, self.state, self.taps, np.float32(0.995), 1e-9, 1e4)
+        rls_step(self.y, self.state, self.taps, np.float32(0.995), 1e-9, 1e4, self.est.prior_step)
 
     def torch_step(self):
         import torch
@@ -203,10 +203,16 @@ class RLSCase(Case):
         den = torch.clamp(lam + y * q1 + q2, min=1e-12)
         e = d - x
         g2, o2 = g + q1 / den * e, o + q2 / den * e
-        n11 = torch.clamp((p11 - q1 * q1 / den) / lam, 1e-9, 1e4)
-        n22 = torch.clamp((p22 - q2 * q2 / den) / lam, 1e-9, 1e4)
+        n11, n12, n22 = (p11 - q1 * q1 / den) / lam, (p12 - q1 * q2 / den) / lam, (p22 - q2 * q2 / den) / lam
+        c = self.est.prior_step  # the stabilised forgetting (kernels/rls.py)
+        cdet = c * torch.clamp(n11 * n22 - n12 * n12, min=0.0)
+        s = 1.0 + c * (n11 + n22) + c * cdet
+        n11, n12, n22 = (n11 + cdet) / s, n12 / s, (n22 + cdet) / s
+        dg, do = c * (1.0 - g2), -c * o2
+        g2, o2 = g2 + n11 * dg + n12 * do, o2 + n12 * dg + n22 * do
+        n11, n22 = torch.clamp(n11, 1e-9, 1e4), torch.clamp(n22, 1e-9, 1e4)
         bound = torch.sqrt(n11 * n22) * 0.999999
-        n12 = torch.maximum(torch.minimum((p12 - q1 * q2 / den) / lam, bound), -bound)
+        n12 = torch.maximum(torch.minimum(n12, bound), -bound)
         return g2, o2, n11, n12, n22, x
 
 

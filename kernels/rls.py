@@ -26,6 +26,8 @@ it: with mu = 0 (the plain method) the smooth part of the residual offsets
 grows like a random walk and the PSNR falls by ~8 dB over 20 000 frames
 (bench/longrun.py). The prior gives those directions a restoring force; it
 also keeps R >= mu*I, i.e. P <= I/mu: no covariance wind-up while mu > 0.
+Cost: no memory traffic (the same state, one more scalar argument); about 20
+flops and one division more per pixel.
 
 P is symmetric; it is stored as 3 floats per pixel (p11, p12, p22).
 """

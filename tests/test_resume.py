@@ -195,9 +195,9 @@ def test_manifest_records_the_run(tmp_path):
     assert m["status"] == "complete" and m["nuc_warp"]["version"] == __version__
     assert m["input"]["files"] == [{"path": os.path.abspath(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns}]
     assert m["input"]["shape"] == [10, 12, 16] and m["input"]["dtype"] == "uint16"
-    assert m["method"] == "rls" and m["parameters"] == {"forgetting": 0.99, "delta": 1.0, "window": 5,
+    assert m["method"] == "rls" and m["parameters"] == {"forgetting": 0.99, "delta": 1.0, "prior": 4.0, "window": 5,
                                                          "filter": "box", "sigma": None,
-                                                         "constraint": "mean"}
+                                                         "constraint": "none"}
     assert m["device"] == "cpu" and m["units"] == "counts" and m["full_scale"] == 2.0**14 - 1
     assert m["output"]["pixel_type"] == "float" and m["output"]["compression"] == "zip"
     assert m["frames_in"] == m["frames_written"] == 10 and m["checkpoint"] is None
