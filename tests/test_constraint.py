@@ -161,16 +161,18 @@ def test_plain_method_drifts(device, method):
         assert psnr1 < psnr0 - 6.0
 
 
-def test_cli_long_run_keeps_contrast_and_psnr(tmp_path, device):
-    """20 000 frames through ``nuc-warp correct``: the EXR frames near 1000 and
-    near the end against the simulation's truth."""
+@pytest.mark.parametrize("method", sorted(ESTIMATORS))
+def test_cli_long_run_keeps_contrast_and_psnr(tmp_path, device, method):
+    """20 000 frames through ``nuc-warp correct`` with the method's defaults
+    (LMS: the mean constraint; RLS: the stabilised forgetting): the EXR frames
+    near 1000 and near the end against the simulation's truth."""
     num_frames, h, w = 20_000, 16, 16
     seq = PannedSequence(num_frames, h, w, seed=5)
     path = tmp_path / "long.npy"
     np.save(path, seq.counts(0, num_frames))
     out = tmp_path / "out"
     assert main(["correct", str(path), "-o", str(out), "--device", device, "--bits", "14", "--quiet",
-                 "--float", "--chunk", "512"]) == 0
+                 "--float", "--chunk", "512", "--method", method]) == 0
     marks = []
     for first in (1000, num_frames - WINDOW):
         x = [read_exr(os.path.join(out, f"frame_{k:06d}.exr"))[0][:, :, 0]
@@ -180,4 +182,5 @@ def test_cli_long_run_keeps_contrast_and_psnr(tmp_path, device):
     assert 0.8 <= contrast1 / contrast0 <= 1.25
     assert psnr1 >= psnr0 - 0.5, f"PSNR {psnr0:.2f} dB at frame 1000, {psnr1:.2f} dB at the end"
     _, attrs = read_exr(os.path.join(out, "frame_000000.exr"))
-    assert '"constraint": "mean"' in attrs["nucwarp:parameters"]
+    expected = '"constraint": "mean"' if method == "lms" else '"prior": 4.0'
+    assert expected in attrs["nucwarp:parameters"]
