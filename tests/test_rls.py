@@ -103,7 +103,7 @@ def test_rls_removes_fixed_pattern_noise_on_a_moving_scene(device):
 def test_bad_rls_parameters():
     from nuc_warp import InputError
 
-    for kw in ({"forgetting": 0.0}, {"prior": -1.0}, {"forgetting": 1.5}, {"delta": -1.0}, {"window": 4}, {"filter": "median"},
-               {"window": 99}):
+    for kw in ({"forgetting": 0.0}, {"prior": -1.0}, {"forgetting": 1.5}, {"delta": -1.0}, {"window": 4},
+               {"filter": "median"}, {"window": 99}):
         with pytest.raises(InputError):
             RLSEstimator(1, 32, 32, "cpu", **kw)
