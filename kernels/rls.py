@@ -24,10 +24,10 @@ the offsets leaves e unchanged and nothing in the data removes it, while each
 step (and the mean constraint's correction of the drift toward g -> 0) adds to
 it: with mu = 0 (the plain method) the smooth part of the residual offsets
 grows like a random walk and the PSNR falls by ~8 dB over 20 000 frames
-(bench/longrun.py). The prior gives those directions a restoring force; it
-also keeps R >= mu*I, i.e. P <= I/mu: no covariance wind-up while mu > 0.
-Cost: no memory traffic (the same state, one more scalar argument); about 20
-flops and one division more per pixel.
+(bench/longrun.py, mean constraint on). The prior gives those directions a
+restoring force; it also keeps R >= mu*I, i.e. P <= I/mu: no covariance
+wind-up while mu > 0. Cost: no extra memory traffic (the same state, one more
+scalar argument); about 20 flops and one division more per pixel.
 
 P is symmetric; it is stored as 3 floats per pixel (p11, p12, p22).
 """
@@ -134,9 +134,9 @@ def update_rls(
     n12 = n12 * inv_s
     n22 = (n22 + cdet) * inv_s
     dg = prior * (1.0 - g)
-    do = prior * (0.0 - o)
-    g = g + n11 * dg + n12 * do
-    o = o + n12 * dg + n22 * do
+    d_o = prior * (0.0 - o)
+    g = g + n11 * dg + n12 * d_o
+    o = o + n12 * dg + n22 * d_o
     n11 = wp.clamp(n11, p_min, p_max)
     n22 = wp.clamp(n22, p_min, p_max)
     bound = wp.sqrt(n11 * n22) * 0.999999
