@@ -64,9 +64,10 @@ def _open_input(args, path, full_scale=None):
 def _add_estimator_options(p, block_default: int):
     """The estimators' options, one group for ``correct`` and ``model``."""
     p.add_argument("--window", type=int, help="LMS window (default 3) or RLS low-pass filter size (default 5), odd")
-    p.add_argument("--constraint", choices=["mean", "none"], default="mean",
-                   help="LMS/RLS: keep the mean gain at 1 and the mean offset at 0 per image (default mean; "
-                        "none: the plain method, which drifts toward a flat image on long runs)")
+    p.add_argument("--constraint", choices=["mean", "none"],
+                   help="LMS/RLS: keep the mean gain at 1 and the mean offset at 0 per image (default: mean for "
+                        "LMS, none for RLS, whose --prior holds it; none with LMS, or with RLS --prior 0: the plain "
+                        "method, which drifts toward a flat image on long runs)")
     lms = p.add_argument_group("LMS")
     lms.add_argument("--lr", type=float, default=0.05,
                      help="step eta for normalised frames: in (0, 0.75) for the 3x3 box, (0, 0.5) for other "
@@ -85,6 +86,9 @@ def _add_estimator_options(p, block_default: int):
     rls = p.add_argument_group("RLS")
     rls.add_argument("--forgetting", type=float, default=0.995, help="forgetting factor lambda (default 0.995)")
     rls.add_argument("--delta", type=float, default=1.0, help="P0 = delta*I (default 1)")
+    rls.add_argument("--prior", type=float, default=4.0, metavar="MU",
+                     help="weight mu of the prior g = 1, o = 0 that the stabilised forgetting relaxes to, which "
+                          "holds the quality over long runs (default 4; 0: the plain RLS)")
     rls.add_argument("--filter", choices=["box", "gaussian"], default="box", help="low-pass filter (default box)")
     rls.add_argument("--sigma", type=float, help="Gaussian filter std, pixels (default window/6)")
     st = p.add_argument_group("statistical")
@@ -199,11 +203,11 @@ def method_parameters(args, full_scale: float | None = None, method: str | None 
         scale = None if args.adaptive_scale is None else args.adaptive_scale / counts
         return {"step": args.lr, "window": 3 if args.window is None else args.window,
                 "neighbourhood": args.neighbourhood, "adaptive": args.adaptive, "adaptive_scale": scale,
-                "gate": args.gate / counts, "constraint": args.constraint}
+                "gate": args.gate / counts, "constraint": args.constraint or "mean"}
     if method == "rls":
-        return {"forgetting": args.forgetting, "delta": args.delta,
+        return {"forgetting": args.forgetting, "delta": args.delta, "prior": args.prior,
                 "window": 5 if args.window is None else args.window, "filter": args.filter, "sigma": args.sigma,
-                "constraint": args.constraint}
+                "constraint": args.constraint or "none"}
     noise_var = args.noise_var
     if args.noise_var_from:
         from .statistical import temporal_noise_variance

@@ -35,8 +35,8 @@ def filter_taps(window: int, kind: str = "box", sigma: float | None = None) -> n
 
 def _launch_image(est, frames, frame_offset, corrected):
     wp.launch(rls_kernels.update_rls_image, est.batch,
-              inputs=[frames, frame_offset, est.height, est.width, est.taps, est.radius, est.forgetting, est.p_min,
-                      est.p_max, est._scratch, est._rows],
+              inputs=[frames, frame_offset, est.height, est.width, est.taps, est.radius, est.forgetting,
+                      est.prior_step, est.p_min, est.p_max, est._scratch, est._rows],
               outputs=[corrected, *est._state()], device=est.device)
 
 
@@ -44,7 +44,7 @@ def _launch_strips(est, frames, frame_offset, corrected):
     k = est.rows_per_thread
     wp.launch(rls_kernels.update_rls_strips, est.batch * (-(-est.height // k)) * (est.width // 4),
               inputs=[frames, frame_offset, est.gain, est.offset, est.height, est.width, est.taps, est.radius,
-                      est.forgetting, est.p_min, est.p_max, k],
+                      est.forgetting, est.prior_step, est.p_min, est.p_max, k],
               outputs=[est._gain_next, est._offset_next, est.p11, est.p12, est.p22, corrected], device=est.device)
     est.gain, est._gain_next = est._gain_next, est.gain  # g and o ping-pong, P is updated in place
     est.offset, est._offset_next = est._offset_next, est.offset
@@ -56,7 +56,7 @@ def _launch_rows(est, frames, frame_offset, corrected):
               outputs=[corrected, est._rows], device=est.device)
     wp.launch(rls_kernels.update_rls, est.num_pixels,
               inputs=[frames, frame_offset, est._rows, est.height, est.width, est.taps, est.radius, est.forgetting,
-                      est.p_min, est.p_max],
+                      est.prior_step, est.p_min, est.p_max],
               outputs=est._state(), device=est.device)
 
 
@@ -77,19 +77,29 @@ KERNELS = VariantTable("RLS", [
 
 class RLSEstimator(Estimator):
     """Per-pixel 2-tap RLS on theta = [g, o], phi = [y, 1], desired d = the
-    low-pass filtered corrected frame; theta0 = [1, 0], P0 = delta*I.
+    low-pass filtered corrected frame; theta0 = [1, 0], P0 = delta*I; the
+    forgetting is stabilised toward the prior theta0 (kernels/rls.py).
 
     Args:
         batch, height, width, device, sample_every: see ``Estimator``.
         forgetting: lambda in (0, 1].
         delta: P0 = delta * I (> 0).
+        prior: mu >= 0, the information R0 = mu*I of the prior theta0 = [1, 0]
+            that the stabilised forgetting relaxes to (kernels/rls.py); 0 runs
+            the plain exponential forgetting of Torres et al. The default 4 is
+            about the information a panned scene gives g in one memory length
+            1/(1 - lambda): it holds mean(g) near 1 (0.97 on bench/longrun.py)
+            and the PSNR over long runs by itself, per pixel.
         window: odd size >= 3 of the low-pass filter (k x k, separable).
         filter: ``box`` or ``gaussian``; ``sigma`` the Gaussian's std, pixels.
         p_bounds: (min, max) of P's diagonal (the guard in kernels/rls.py);
             default (1e-9, max(1e4, 10*delta)).
-        constraint: ``mean`` (default: keep mean(g) = 1, mean(o) = 0 per image,
-            which stops the collapse toward g -> 0) or ``none`` (the plain
-            method); see ``Estimator.set_constraint``.
+        constraint: ``none`` (default) or ``mean`` (also keep mean(g) = 1,
+            mean(o) = 0 per image, ``Estimator.set_constraint``). The prior
+            already stops RLS's collapse toward g -> 0; the mean shift on top
+            of it costs ~4 dB of PSNR (bench/longrun.py: its uniform gain
+            shift, balanced by the update, leaves scene-dependent offsets).
+            ``prior=0, constraint="none"`` is the plain method.
 
     Attributes:
         gain, offset: g, o, wp.array float32 (B*H*W,).
@@ -106,21 +116,24 @@ class RLSEstimator(Estimator):
     state_arrays = ("gain", "offset", "p11", "p12", "p22")
 
     def __init__(self, batch, height, width, device=None, *, forgetting: float = 0.995, delta: float = 1.0,
-                 window: int = 5, filter: str = "box", sigma: float | None = None, p_bounds=None,
-                 constraint: str = "mean", sample_every: int = 0):
+                 window: int = 5, filter: str = "box", sigma: float | None = None, prior: float = 4.0,
+                 p_bounds=None, constraint: str = "none", sample_every: int = 0):
         super().__init__(batch, height, width, device, sample_every)
         self.set_constraint(constraint)
         if not 0 < forgetting <= 1:
             raise InputError(f"forgetting factor must be in (0, 1], got {forgetting}")
         if not delta > 0:
             raise InputError(f"delta must be > 0, got {delta}")
+        if not prior >= 0:
+            raise InputError(f"prior weight must be >= 0, got {prior}")
         if window < 3:  # d = the frame itself: the error is 0 and g, o never move
             raise InputError(f"RLS window must be an odd size >= 3 (a window of 1 filters nothing, so the "
                              f"correction stays the identity), got {window}")
         if window > min(height, width):
             raise InputError(f"RLS window {window} is larger than the {height}x{width} frame")
         taps = filter_taps(window, filter, sigma)
-        self.forgetting, self.delta = float(forgetting), float(delta)
+        self.forgetting, self.delta, self.prior = float(forgetting), float(delta), float(prior)
+        self.prior_step = (1.0 - self.forgetting) * self.prior  # c of the kernels
         self.window, self.filter, self.sigma = int(window), filter, sigma
         self.p_min, self.p_max = p_bounds or (1e-9, max(1e4, 10 * self.delta))
         n, dev = self.num_pixels, self.device
@@ -143,8 +156,8 @@ class RLSEstimator(Estimator):
 
     @property
     def parameters(self) -> dict:
-        return {"forgetting": self.forgetting, "delta": self.delta, "window": self.window, "filter": self.filter,
-                "sigma": self.sigma, "constraint": self.constraint}
+        return {"forgetting": self.forgetting, "delta": self.delta, "prior": self.prior, "window": self.window,
+                "filter": self.filter, "sigma": self.sigma, "constraint": self.constraint}
 
     def graph_safe(self, num_frames):
         if self.observers or self.sample_every or not self.constraint_fits(num_frames):
