@@ -181,6 +181,12 @@ def method_parameters(args, full_scale: float | None = None) -> dict:
     flat field (``--noise-var-from``) is normalised with it, so that its
     variance is in the same normalised units."""
     if args.method == "lms":
+        # checked here, in the units the user gave (the estimator sees them divided by the full scale)
+        if not args.gate >= 0:
+            raise InputError(f"--gate must be >= 0 input counts (0: off), got {args.gate:g}")
+        if args.adaptive_scale is not None and not 0 < args.adaptive_scale < float("inf"):
+            raise InputError(f"--adaptive-scale must be a positive number of input counts, "
+                             f"got {args.adaptive_scale:g}")
         counts = full_scale or 1.0
         scale = None if args.adaptive_scale is None else args.adaptive_scale / counts
         return {"step": args.lr, "window": 3 if args.window is None else args.window,
@@ -215,10 +221,36 @@ def _inputs_full_scale(args, readers) -> float:
     return readers[0].full_scale
 
 
+# options that only some methods read: given to another method they would be ignored without a word
+_METHOD_OPTIONS = {
+    "window": ("--window", ("lms", "rls")), "constraint": ("--constraint", ("lms", "rls")),
+    "lr": ("--lr", ("lms",)), "neighbourhood": ("--neighbourhood", ("lms",)), "adaptive": ("--adaptive", ("lms",)),
+    "adaptive_scale": ("--adaptive-scale", ("lms",)), "gate": ("--gate", ("lms",)),
+    "forgetting": ("--forgetting", ("rls",)), "delta": ("--delta", ("rls",)), "filter": ("--filter", ("rls",)),
+    "sigma": ("--sigma", ("rls",)),
+    "block": ("--block", ("statistical",)), "tmin": ("--tmin", ("statistical",)),
+    "tmax": ("--tmax", ("statistical",)), "noise_var": ("--noise-var", ("statistical",)),
+    "noise_var_from": ("--noise-var-from", ("statistical",)), "smoothing": ("--smoothing", ("statistical",)),
+    "noncausal": ("--noncausal", ("statistical",)),
+}
+
+
+def check_method_options(args) -> None:
+    """Refuse an option that the chosen method does not read (``--lr`` with
+    ``--method rls``, ``--block`` with LMS, ...): the run would ignore it. An
+    option counts as given when it differs from its default."""
+    defaults = build_parser().parse_args(["correct"])
+    for dest, (flag, methods) in _METHOD_OPTIONS.items():
+        if args.method not in methods and getattr(args, dest) != getattr(defaults, dest):
+            raise InputError(f"{flag} applies to --method {' or '.join(methods)} only, not to --method "
+                             f"{args.method}: drop it or choose that method")
+
+
 def _run_correct(args) -> int:
     from .correct import correct_sequences
     from .sample import sample_reader
 
+    check_method_options(args)
     if args.inputs:
         readers = [_open_input(args, p) for p in args.inputs]
     else:

@@ -56,6 +56,10 @@ def write_atomic(path: str, write) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:  # name the file: a full disk mid-write raises an error without one
+        if exc.filename is not None and exc.errno is not None:
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc), path) from exc
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)

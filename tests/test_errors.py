@@ -2,6 +2,7 @@
 written where it can be: the CLI through a subprocess, the driver in-process."""
 
 import contextlib
+import errno
 import json
 import logging
 import os
@@ -241,8 +242,11 @@ def test_unexpected_errors_end_as_one_line(monkeypatch, capsys):
 @pytest.mark.parametrize("sig,status,word", [(signal.SIGTERM, 143, "terminated"), (signal.SIGINT, 130, "interrupted")])
 def test_signal_stops_the_run_cleanly(tmp_path, sig, status, word):
     np.save(tmp_path / "long.npy", np.random.default_rng(3).integers(0, 4000, (20000, 16, 16), dtype=np.uint16))
+    # a shell's background job inherits SIGINT ignored, and Python then keeps it ignored: give the run the
+    # default disposition a terminal's foreground job has, so the test does not depend on how pytest was started
     proc = subprocess.Popen([sys.executable, "-m", "nuc_warp", "correct", "long.npy", "--quiet", "--device", "cpu",
-                             "-o", "out"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "-o", "out"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not (tmp_path / "out" / "frame_000040.exr").exists():
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
@@ -262,3 +266,43 @@ def test_signal_stops_the_run_cleanly(tmp_path, sig, status, word):
         assert json.load(f)["status"] == "incomplete"
     for n in frames[-4:]:  # the last frames written are complete
         assert read_exr(str(tmp_path / "out" / n))[0].shape == (16, 16, 1)
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--method", "rls", "--lr", "0.1"], "--lr applies to --method lms only, not to --method rls"),
+    (["--method", "rls", "--gate", "20"], "--gate applies to --method lms only"),
+    (["--method", "lms", "--block", "20"], "--block applies to --method statistical only, not to --method lms"),
+    (["--method", "lms", "--forgetting", "0.99"], "--forgetting applies to --method rls only"),
+    (["--method", "statistical", "--window", "5"], "--window applies to --method lms or rls only"),
+    (["--method", "statistical", "--constraint", "none"], "--constraint applies to --method lms or rls only"),
+    (["--gate", "-1"], "--gate must be >= 0 input counts (0: off), got -1"),  # the user's units, not normalised
+    (["--adaptive", "--adaptive-scale", "-3"], "--adaptive-scale must be a positive number of input counts, got -3"),
+])
+def test_options_the_method_would_ignore_or_in_the_wrong_range_are_refused(inputs, args, message):
+    before = tree(inputs)
+    line = one_error_line(run_cli("correct", "in.npy", "--quiet", "--device", "cpu", "-o", "o", *args, cwd=inputs))
+    assert message in line
+    assert tree(inputs) == before
+
+
+def test_method_options_given_to_their_method_are_accepted():
+    parse = cli.build_parser().parse_args
+    for argv in (["--method", "rls", "--window", "7", "--constraint", "none", "--forgetting", "0.99"],
+                 ["--method", "lms", "--lr", "0.1", "--gate", "20", "--window", "5"],
+                 ["--method", "statistical", "--block", "20", "--noncausal", "--tmin", "0.1", "--tmax", "0.5"],
+                 ["--method", "rls", "--lr", "0.05"]):  # a default value is not a given option
+        cli.check_method_options(parse(["correct", *argv]))
+
+
+def test_a_failed_atomic_write_names_its_file(tmp_path):
+    from nuc_warp.manifest import write_atomic
+
+    def full(f):  # what a write on a full disk raises: an errno, no file name
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    path = str(tmp_path / ".nuc-warp-checkpoint-0.npz")
+    with pytest.raises(OSError) as info:
+        write_atomic(path, full)
+    assert info.value.errno == errno.ENOSPC and info.value.filename == path
+    assert cli._os_error_text(info.value) == f"{path}: No space left on device"
+    assert os.listdir(tmp_path) == []  # the temporary is removed
