@@ -136,6 +136,7 @@ class SequenceSummary:
     roughness_corrected: float = 0.0
     invalid_pixels: int | None = None
     note: str = ""  # e.g. how a resumed run started
+    frames_processed: int | None = None  # frames corrected by this run (fewer when resumed); None: frames_in
     full_scale: float = 1.0
     full_scale_source: str = ""
     pixel_type: str = "half"
@@ -161,8 +162,14 @@ class CorrectionSummary:
         return sum(s.frames_written for s in self.sequences)
 
     @property
+    def frames_processed(self) -> int:
+        """Frames corrected by this run: a resumed run skips those before its
+        checkpoint, a run found complete already corrects none."""
+        return sum(s.frames_in if s.frames_processed is None else s.frames_processed for s in self.sequences)
+
+    @property
     def frames_per_second(self) -> float:
-        return self.frames_in / self.seconds if self.seconds > 0 else 0.0
+        return self.frames_processed / self.seconds if self.seconds > 0 else 0.0
 
     def lines(self) -> list:
         out = []
@@ -176,8 +183,11 @@ class CorrectionSummary:
             out.append(f"{s.name}: {s.frames_written}/{s.frames_in} frames -> {s.output}{note}; mean roughness "
                        f"raw {s.roughness_raw:.5f} corrected {s.roughness_corrected:.5f}{invalid}{scale}{pixels}"
                        f"{clamped}")
-        out.append(f"{self.method} on {self.device}: {self.frames_in} frames in, {self.frames_written} written, "
-                   f"{self.seconds:.2f} s, {self.frames_per_second:.1f} frames/s")
+        processed = self.frames_processed
+        this_run = "" if processed == self.frames_in else f" ({processed} corrected by this run)"
+        rate = f", {self.frames_per_second:.1f} frames/s" if processed else ""
+        out.append(f"{self.method} on {self.device}: {self.frames_in} frames in, {self.frames_written} written"
+                   f"{this_run}, {self.seconds:.2f} s{rate}")
         return out
 
 
@@ -388,7 +398,8 @@ def _start_records(readers, folders, writers, outdir, groups, estimators, method
             records.append([SequenceSummary(readers[k].name, folders[k], readers[k].num_frames,
                                             old["frames_written"], old["roughness"]["raw"],
                                             old["roughness"]["corrected"], old.get("invalid_pixels"),
-                                            note="complete already: nothing to do") for k, _, old in plan])
+                                            note="complete already: nothing to do", frames_processed=0)
+                            for k, _, old in plan])
             continue
         restored = None
         if resume:
@@ -441,6 +452,7 @@ def _correct_group(readers, writers, estimator, chunk_frames, units, summary, ba
         rough_corr[:] = record.restored["rough_corr"]
         for info in infos:
             info.note = f"resumed at frame {first}"
+            info.frames_processed = num_frames - first
         if bar is not None:
             bar.update(first * batch)
 

@@ -164,6 +164,9 @@ def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, device, ca
     monkeypatch.undo()  # space freed
     summary = correct_sequences([open_sequence(path, bits=14)], str(out), resume=True, **kw)
     assert summary.frames_written == 72 and f"resumed at frame {checkpoint}" in summary.lines()[0]
+    # the rate counts the frames this run corrected, not those before the checkpoint
+    assert summary.frames_processed == 72 - checkpoint
+    assert f"72 written ({72 - checkpoint} corrected by this run)" in summary.lines()[-1]
     correct_sequences([open_sequence(path, bits=14)], str(tmp_path / "ref"), **kw)
     assert_same_outputs(out, tmp_path / "ref", device)
     assert manifest(out)["status"] == "complete"
@@ -226,6 +229,7 @@ def test_resume_checks_inputs_and_options(tmp_path):
         resume(overwrite=True)
     summary = resume()  # complete already: nothing is rewritten
     assert "complete already" in summary.lines()[0] and summary.frames_written == 12
+    assert summary.frames_processed == 0 and "frames/s" not in summary.lines()[-1]  # no rate of nothing
     before = os.stat(os.path.join(out, "frame_000000.exr")).st_mtime_ns
     st = os.stat(path)
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
