@@ -244,6 +244,12 @@ def check_method_options(args) -> None:
         if args.method not in methods and getattr(args, dest) != getattr(defaults, dest):
             raise InputError(f"{flag} applies to --method {' or '.join(methods)} only, not to --method "
                              f"{args.method}: drop it or choose that method")
+    if args.adaptive_scale is not None and not args.adaptive:
+        raise InputError("--adaptive-scale sets the scale of --adaptive, which is not given: add --adaptive")
+    if args.sigma is not None and args.filter != "gaussian":
+        raise InputError("--sigma is the Gaussian filter's width, but the filter is box: add --filter gaussian")
+    if args.noise_var_from and args.noise_var != defaults.noise_var:
+        raise InputError("give --noise-var or --noise-var-from, not both")
 
 
 def _run_correct(args) -> int:

@@ -30,7 +30,7 @@ def test_quick_start_corrects_the_bundled_sample(tmp_path):
     (["correct", "in.npy", "--lr", "1.9", "-o", "o"], "LMS step must be in (0, 0.75) for the 3x3 box window"),
     (["correct", "in.npy", "--lr", "0.6", "--neighbourhood", "cross", "-o", "o"], "LMS step must be in (0, 0.5)"),
     (["correct", "in.npy", "--gate", "-1", "-o", "o"], "gate must be >= 0"),
-    (["correct", "in.npy", "--adaptive", "--adaptive-scale", "0", "-o", "o"], "adaptive scale must be"),
+    (["correct", "in.npy", "--adaptive", "--adaptive-scale", "0", "-o", "o"], "--adaptive-scale must be a positive"),
     (["correct", "in.npy", "--method", "kalman", "-o", "o"], "invalid choice"),
     (["correct", "in.npy", "--window", "x", "-o", "o"], "invalid int"),
     (["correct", "in.avi", "-o", "o"], "unknown format"),

@@ -275,6 +275,10 @@ def test_signal_stops_the_run_cleanly(tmp_path, sig, status, word):
     (["--method", "lms", "--forgetting", "0.99"], "--forgetting applies to --method rls only"),
     (["--method", "statistical", "--window", "5"], "--window applies to --method lms or rls only"),
     (["--method", "statistical", "--constraint", "none"], "--constraint applies to --method lms or rls only"),
+    (["--adaptive-scale", "30"], "--adaptive-scale sets the scale of --adaptive, which is not given"),
+    (["--method", "rls", "--sigma", "2"], "--sigma is the Gaussian filter's width, but the filter is box"),
+    (["--method", "statistical", "--noise-var", "1e-6", "--noise-var-from", "in.npy"],
+     "give --noise-var or --noise-var-from, not both"),
     (["--gate", "-1"], "--gate must be >= 0 input counts (0: off), got -1"),  # the user's units, not normalised
     (["--adaptive", "--adaptive-scale", "-3"], "--adaptive-scale must be a positive number of input counts, got -3"),
 ])
@@ -290,6 +294,9 @@ def test_method_options_given_to_their_method_are_accepted():
     for argv in (["--method", "rls", "--window", "7", "--constraint", "none", "--forgetting", "0.99"],
                  ["--method", "lms", "--lr", "0.1", "--gate", "20", "--window", "5"],
                  ["--method", "statistical", "--block", "20", "--noncausal", "--tmin", "0.1", "--tmax", "0.5"],
+                 ["--method", "rls", "--filter", "gaussian", "--sigma", "2"],
+                 ["--method", "lms", "--adaptive", "--adaptive-scale", "30"],
+                 ["--method", "statistical", "--noise-var-from", "flat.npy"],
                  ["--method", "rls", "--lr", "0.05"]):  # a default value is not a given option
         cli.check_method_options(parse(["correct", *argv]))
 
