@@ -29,11 +29,13 @@ def test_readme_command_lines_parse():
     the CLI has (a renamed or removed option fails here)."""
     import shlex
 
-    from nuc_warp.cli import build_parser
+    from nuc_warp.cli import build_parser, check_method_options
 
     readme = open(os.path.join(ROOT, "README.md")).read()
     block = re.search(r"## Command line.*?```bash\n(.*?)```", readme, re.S).group(1)
     commands = [line.split("#")[0].strip() for line in block.splitlines() if line.startswith("nuc-warp ")]
     assert len(commands) >= 8
     for command in commands:
-        build_parser().parse_args(shlex.split(command)[1:])
+        args = build_parser().parse_args(shlex.split(command)[1:])
+        if args.command == "correct":  # and none gives an option its method would refuse
+            check_method_options(args)
