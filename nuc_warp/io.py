@@ -215,6 +215,10 @@ class FrameReader:
         if full_scale:
             self.full_scale, self.full_scale_source = float(full_scale), "given"
         elif bits is not None or self.dtype.kind != "f":
+            width = 8 * self.dtype.itemsize
+            if bits is not None and self.dtype.kind in "ui" and bits > width:  # 2^bits - 1 cannot be reached
+                raise InputError(f"{self.path}: --bits {bits} is more than the {width} bits of its {self.dtype.name} "
+                                 f"samples; give the bits the camera delivers (at most {width}) or --full-scale")
             self.full_scale = default_full_scale(self.dtype, bits)
             self.full_scale_source = "dtype" if bits is None else "bits"
         else:

@@ -102,6 +102,20 @@ def test_npy_counts_above_bits_are_refused(tmp_path):
     assert open_sequence(str(path)).full_scale == 65535
 
 
+def test_bits_beyond_the_sample_width_are_refused(tmp_path):
+    counts = np.full((4, 6, 8), 200, np.uint8)
+    path = tmp_path / "seq.npy"
+    np.save(path, counts)
+    # 8-bit samples never reach 2^14 - 1: normalised they would lie below 0.016, and LMS then barely moves g
+    with pytest.raises(InputError, match=r"seq\.npy: --bits 14 is more than the 8 bits of its uint8 samples"):
+        open_sequence(str(path), bits=14)
+    np.save(tmp_path / "s16.npy", counts.astype(np.uint16))
+    with pytest.raises(InputError, match=r"--bits 17 is more than the 16 bits of its uint16 samples"):
+        open_sequence(str(tmp_path / "s16.npy"), bits=17)
+    assert open_sequence(str(path), bits=8).full_scale == 255 and open_sequence(str(path), bits=6).full_scale == 63
+    assert open_sequence(str(path), full_scale=16383).full_scale == 16383  # a given scale is the user's choice
+
+
 def test_big_endian_raw_read_as_little_endian_is_refused(tmp_path, rng):
     counts = rng.integers(0, 2**14, (12, 6, 8), dtype=np.uint16)
     path = tmp_path / "in" / "grab.raw"
