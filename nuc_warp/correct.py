@@ -384,6 +384,11 @@ def _start_records(readers, folders, writers, outdir, groups, estimators, method
                     raise InputError(f"{folders[k]} has no {run_manifest.MANIFEST}: nothing to resume "
                                      "(run without --resume)")
                 run_manifest.check_resumable(old, new, folders[k])
+                missing = run_manifest.missing_outputs(folders[k], old) if old["status"] == "complete" else []
+                if missing:  # "complete already" would claim files that are gone; no checkpoint is left
+                    raise InputError(f"cannot resume {folders[k]}: its {run_manifest.MANIFEST} says complete, but "
+                                     f"{len(missing)} of its files are gone (e.g. {missing[0]}); pass --overwrite to "
+                                     f"run it again")
                 new.update(run_id=old["run_id"], started=old["started"])
             plan.append((k, new, old))
         plans.append(plan)

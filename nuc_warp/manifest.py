@@ -226,6 +226,13 @@ def earlier_frames(manifest: dict) -> list:
     return [frame_name(k, digits) for k in range(int(manifest.get("frames_in", 0)))]
 
 
+def missing_outputs(folder: str, manifest: dict) -> list:
+    """The frames and ``parameters.exr`` of a run whose ``manifest`` says
+    ``complete`` that are no longer in ``folder`` (deleted since)."""
+    names = earlier_frames(manifest)[:int(manifest.get("frames_written", 0))] + ["parameters.exr"]
+    return [name for name in names if not os.path.isfile(os.path.join(folder, name))]
+
+
 def remove_earlier_outputs(folder: str, manifest: dict, keep: set) -> int:
     """``--overwrite``: remove the earlier run's frames, parameters.exr and
     checkpoint (named by its manifest of one sequence) that are not in

@@ -240,6 +240,21 @@ def test_resume_checks_inputs_and_options(tmp_path):
     assert main(["correct", path, "-o", out, "--resume", "--bits", "14", "--device", "cpu", "--quiet"]) == 2
 
 
+@pytest.mark.parametrize("gone", ["frame_000005.exr", "parameters.exr"])
+def test_resume_of_a_complete_run_with_files_gone_is_refused(tmp_path, gone):
+    path = write_sequence(tmp_path / "s.npy", 12)
+    out = tmp_path / "out"
+    kw = dict(device="cpu", chunk_frames=4)
+    correct_sequences([open_sequence(path, bits=14)], str(out), **kw)
+    os.remove(out / gone)
+    before = sorted(os.listdir(out))
+    # "complete already" would report 12 frames written while one is gone
+    with pytest.raises(InputError, match=rf"says complete, but 1 of its files are gone \(e\.g\. {gone}\); pass "
+                                         r"--overwrite"):
+        correct_sequences([open_sequence(path, bits=14)], str(out), resume=True, **kw)
+    assert sorted(os.listdir(out)) == before and manifest(out)["status"] == "complete"
+
+
 def test_overwrite_removes_only_the_earlier_runs_frames(tmp_path):
     out = tmp_path / "out"
     correct_sequences([open_sequence(write_sequence(tmp_path / "long.npy", 20), bits=14)], str(out), device="cpu")
