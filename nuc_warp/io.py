@@ -258,6 +258,11 @@ class NpyReader(ArrayReader):
 
     def __init__(self, path: str, bits: int | None = None, full_scale: float | None = None):
         try:
+            with open(path, "rb") as f:
+                magic = f.read(6)
+            if magic != b"\x93NUMPY":  # np.load would try a pickle and say so: misleading for a broken file
+                raise InputError(f"{path}: not a .npy file (it does not start with the NPY header; "
+                                 f"{os.path.getsize(path)} bytes)")
             frames = np.load(path, mmap_mode="r", allow_pickle=False)
         except (OSError, ValueError) as exc:
             raise InputError(f"{path}: not a readable .npy file ({exc})") from None

@@ -203,3 +203,13 @@ def test_wrong_npy_rank(tmp_path):
     np.save(path, np.zeros((4, 4)))
     with pytest.raises(InputError, match=r"\(T, H, W\)"):
         open_sequence(str(path))
+
+
+def test_a_file_that_is_not_npy_is_named_as_such(tmp_path):
+    path = tmp_path / "seq.npy"
+    path.write_bytes(b"garbage")  # np.load would fall back to pickle and talk about allow_pickle
+    with pytest.raises(InputError, match=r"seq\.npy: not a \.npy file \(it does not start with the NPY header; "
+                                         r"7 bytes\)"):
+        open_sequence(str(path))
+    np.save(path, np.zeros((2, 3, 4), np.uint16))
+    assert open_sequence(str(path)).num_frames == 2
