@@ -56,6 +56,10 @@ def write_atomic(path: str, write) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:  # name the file: a full disk mid-write raises an error without one
+        if exc.filename is not None and exc.errno is not None:
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc), path) from exc
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
@@ -220,6 +224,13 @@ def earlier_frames(manifest: dict) -> list:
     """Names of every frame the run of ``manifest`` may have written."""
     digits = int(manifest.get("output", {}).get("digits", 6))
     return [frame_name(k, digits) for k in range(int(manifest.get("frames_in", 0)))]
+
+
+def missing_outputs(folder: str, manifest: dict) -> list:
+    """The frames and ``parameters.exr`` of a run whose ``manifest`` says
+    ``complete`` that are no longer in ``folder`` (deleted since)."""
+    names = earlier_frames(manifest)[:int(manifest.get("frames_written", 0))] + ["parameters.exr"]
+    return [name for name in names if not os.path.isfile(os.path.join(folder, name))]
 
 
 def remove_earlier_outputs(folder: str, manifest: dict, keep: set) -> int:
