@@ -40,6 +40,9 @@ log = logging.getLogger(__name__)
 # Corrected counts may exceed the full scale (a gain correction above 1): half
 # output is the default only while twice the full scale stays within half.
 HALF_HEADROOM = 2.0
+# a NUC removes fixed-pattern noise: corrected frames much rougher than the raw
+# ones mean wrong parameters (an irradiance range that misses the data, ...)
+ROUGHER_WARNING = 1.5
 
 
 def default_device() -> str:
@@ -227,9 +230,13 @@ class CorrectionSummary:
             pixels = f"; float EXR ({s.pixel_type_reason})" if s.pixel_type_reason else ""
             clamped = f"; {s.clamped_pixels} pixel(s) clamped to the half range +-{HALF_MAX:g}" \
                 if s.clamped_pixels else ""
+            rougher = ""
+            if s.roughness_corrected > ROUGHER_WARNING * s.roughness_raw:  # e.g. --tmin/--tmax that miss the data
+                rougher = (f"; WARNING: the corrected frames are {s.roughness_corrected / s.roughness_raw:.3g}x as "
+                           f"rough as the raw ones: check the method's parameters")
             out.append(f"{s.name}: {s.frames_written}/{s.frames_in} frames -> {s.output}{note}; mean roughness "
                        f"raw {s.roughness_raw:.5f} corrected {s.roughness_corrected:.5f}{invalid}{scale}{pixels}"
-                       f"{clamped}")
+                       f"{clamped}{rougher}")
         processed = self.frames_processed
         this_run = "" if processed == self.frames_in else f" ({processed} corrected by this run)"
         rate = f", {self.frames_per_second:.1f} frames/s" if processed else ""

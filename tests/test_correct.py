@@ -182,3 +182,20 @@ def test_bundled_sample_pattern_is_removed(tmp_path, device):
     maps, attrs = read_exr(str(tmp_path / "o" / "parameters.exr"))
     offset = maps[:, :, attrs["channelnames"].index("offset")]
     assert np.corrcoef(offset.ravel(), b.ravel())[0, 1] > 0.6  # measured 0.76
+
+
+def test_summary_warns_when_the_correction_roughens_the_frames(tmp_path):
+    """An irradiance range that misses the data (statistical method) makes the
+    output far rougher than the input: the summary says so."""
+    from nuc_warp.simulate import simulate_sequence
+
+    sim = simulate_sequence(40, 16, 20, seed=3)  # a panned texture: smooth raw frames
+    reader = ArrayReader(sim.frames, name="s", bits=14)
+    params = {"block": 10, "t_min": 0.0, "t_max": 0.01}  # the data spans about 0.15-0.9
+    summary = correct_sequences([reader], str(tmp_path / "bad"), method="statistical", device="cpu",
+                                method_params=params, pixel_type="float")
+    s = summary.sequences[0]
+    assert s.roughness_corrected > 1.5 * s.roughness_raw and "WARNING: the corrected frames are" in summary.lines()[0]
+    good = correct_sequences([ArrayReader(sim.frames, name="s", bits=14)], str(tmp_path / "good"),
+                             method="statistical", device="cpu", method_params={"block": 10})
+    assert "WARNING" not in good.lines()[0]
