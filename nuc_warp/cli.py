@@ -130,6 +130,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run time between two checkpoints of the estimator state (default 5; 0: every chunk)")
     c.add_argument("--writer-threads", type=int, help="EXR encoder threads (default: the CPU count, >= 2)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
+    dist = c.add_argument_group("distributed (pip install 'nuc-warp[distributed]')")
+    where = dist.add_mutually_exclusive_group()
+    where.add_argument("--workers", metavar="N|auto",
+                       help="one Dask task per sequence on a local cluster of N worker processes (auto: one per "
+                            "visible GPU, else per CPU core)")
+    where.add_argument("--scheduler", metavar="tcp://HOST:8786",
+                       help="one Dask task per sequence on the running cluster of this scheduler")
     _add_input_options(c)
     _add_common_options(c)
 
@@ -219,6 +226,8 @@ def _run_correct(args) -> int:
     from .correct import correct_sequences
     from .sample import sample_reader
 
+    if args.workers is not None or args.scheduler is not None:
+        return _run_correct_distributed(args)
     if args.inputs:
         readers = [_open_input(args, p) for p in args.inputs]
     else:
@@ -235,6 +244,30 @@ def _run_correct(args) -> int:
 
     for line in summary.lines():
         print(display_path(line))
+    return 0
+
+
+def _run_correct_distributed(args) -> int:
+    from .distributed import correct_distributed, parse_workers
+    from .io import display_path
+
+    if not args.inputs:
+        raise InputError("--workers and --scheduler need INPUT sequences")
+    input_options = {"shape": args.shape, "dtype": args.dtype, "header_bytes": args.header_bytes,
+                     "frame_header_bytes": args.frame_header_bytes, "bits": args.bits, "full_scale": args.full_scale}
+    result = correct_distributed(
+        args.inputs, args.output, open_input=lambda p: _open_input(args, p), input_options=input_options,
+        workers=None if args.workers is None else parse_workers(args.workers), scheduler=args.scheduler,
+        method_params=lambda readers: method_parameters(args, _inputs_full_scale(args, readers)),
+        progress=not args.quiet, overwrite=args.overwrite, resume=args.resume, method=args.method,
+        device=args.device, chunk_frames=args.chunk, pixel_type=args.pixel_type, compression=args.compression,
+        allow_lossy=args.allow_lossy, units=args.units, writer_threads=args.writer_threads,
+        checkpoint_seconds=args.checkpoint_seconds)
+    for line in result.lines():
+        print(display_path(line))
+    if result.failures:
+        return _fail(f"{len(result.failures)} of {len(args.inputs)} sequence(s) failed (see the summary); the "
+                     f"others are complete")
     return 0
 
 

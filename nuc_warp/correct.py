@@ -284,7 +284,8 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         overwrite: replace existing outputs; the frames of the earlier run
             in a folder (named by its run.json) that this run does not
             rewrite are removed, other files are never touched.
-        progress: show a tqdm progress bar with frames/s.
+        progress: show a tqdm progress bar with frames/s; or an object with
+            ``update(n)``, told of every frame written (from writer threads).
         writer_threads: EXR encoder threads (default: the CPU count, >= 2).
         use_graphs: on CUDA, replay each full chunk from a CUDA graph where
             the method allows it (LMS with an even chunk, RLS).
@@ -367,8 +368,9 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         run_manifest.write_batch_manifest(outdir, readers, folders, "incomplete")
 
     summary = CorrectionSummary(method, str(device))
-    load_kernels(kernel_modules(method), device, notice=progress)
-    bar = progress_bar(sum(r.num_frames for r in readers), progress)
+    external_bar = hasattr(progress, "update")  # a caller's counter (the distributed driver's progress events)
+    load_kernels(kernel_modules(method), device, notice=progress is True)
+    bar = progress if external_bar else progress_bar(sum(r.num_frames for r in readers), progress)
     pool = ThreadPoolExecutor(writer_threads or max(2, os.cpu_count() or 1), thread_name_prefix="nuc-warp-writer")
     start = time.perf_counter()
     try:
@@ -389,7 +391,7 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
                 info.clamped_pixels = writers[k].clamped
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
-        if bar is not None:
+        if bar is not None and not external_bar:
             bar.close()
     summary.seconds = time.perf_counter() - start
     for s in summary.sequences:
