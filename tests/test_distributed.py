@@ -1,0 +1,161 @@
+"""Batch correction on Dask (--workers / --scheduler): the frames equal the
+single-process run's bit for bit on the CPU; a killed worker's task is rerun
+and resumes from its checkpoint; a bad input fails alone; a scheduler that is
+not there is a one-line error. One LocalCluster of 2 processes for the module."""
+
+import json
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+distributed = pytest.importorskip("distributed")
+
+from nuc_warp import distributed as nuc_dist  # noqa: E402
+from nuc_warp.cli import main  # noqa: E402
+from nuc_warp.exr import read_exr  # noqa: E402
+from nuc_warp.simulate import simulate_sequence  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def scheduler():
+    """The address of a LocalCluster of 2 worker processes, one thread each."""
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                       scheduler_kwargs={"dashboard": False}, silence_logs=40)
+    yield cluster.scheduler_address
+    cluster.close()
+
+
+def write_sequence(path, frames, shape, seed):
+    np.save(path, simulate_sequence(frames, *shape, seed=seed).frames)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("inputs")
+    return [write_sequence(d / "a.npy", 24, (12, 16), 0), write_sequence(d / "b.npy", 24, (12, 16), 1),
+            write_sequence(d / "c.npy", 16, (10, 14), 2)]
+
+
+def exr_files(folder):
+    return sorted(n for n in os.listdir(folder) if n.endswith(".exr"))
+
+
+def assert_same_outputs(expected, actual):
+    names = exr_files(expected)
+    assert names and names == exr_files(actual)
+    for n in names:
+        a, b = read_exr(os.path.join(expected, n))[0], read_exr(os.path.join(actual, n))[0]
+        assert np.array_equal(a, b), n  # bit-identical on the CPU
+    old, new = manifest(expected), manifest(actual)
+    for key in ("status", "frames_in", "frames_written", "method", "parameters", "full_scale"):
+        assert old[key] == new[key], key
+    # float64 sums of per-frame roughness: a batch of B sums its (n, B) chunk in another order than B = 1
+    assert new["roughness"] == pytest.approx(old["roughness"], rel=1e-12)
+
+
+def manifest(folder):
+    with open(os.path.join(folder, "run.json")) as f:
+        return json.load(f)
+
+
+def test_outputs_equal_single_process(scheduler, inputs, tmp_path, capsys):
+    opts = ["--device", "cpu", "--quiet", "--chunk", "8"]
+    assert main(["correct", *inputs, "-o", str(tmp_path / "one"), *opts]) == 0
+    capsys.readouterr()
+    assert main(["correct", *inputs, "-o", str(tmp_path / "dask"), "--scheduler", scheduler, *opts]) == 0
+    out = capsys.readouterr().out
+    assert "64 frames in, 64 written" in out and "2 Dask worker(s)" in out
+    for name, n in (("a", 24), ("b", 24), ("c", 16)):
+        assert_same_outputs(tmp_path / "one" / name, tmp_path / "dask" / name)
+        assert f"{name}: {n}/{n} frames -> " in out
+    root = manifest(tmp_path / "dask")
+    assert root["kind"] == "batch" and root["status"] == "complete"
+    assert [s["folder"] for s in root["sequences"]] == ["a", "b", "c"]
+
+
+def test_bad_input_fails_alone(scheduler, inputs, tmp_path, capsys):
+    bad = np.zeros((8, 12, 16), np.float32)
+    bad[3, 2, 5] = np.nan  # found by the worker's input check
+    np.save(tmp_path / "nan.npy", bad)
+    missing = str(tmp_path / "missing.npy")  # found by the client
+    out_dir = tmp_path / "out"
+    args = ["correct", inputs[0], str(tmp_path / "nan.npy"), missing, inputs[2], "-o", str(out_dir),
+            "--scheduler", scheduler, "--device", "cpu", "--quiet"]
+    assert main(args) == 2
+    cap = capsys.readouterr()
+    lines = cap.out.splitlines()
+    failed = [line for line in lines if ": failed -> " in line]
+    assert len(failed) == 2
+    assert failed[0].startswith("nan: failed") and "NaN" in failed[0]
+    assert failed[1].startswith("missing: failed") and "no such file" in failed[1].lower()
+    assert cap.err.strip().splitlines()[-1].startswith("nuc-warp: error: 2 of 4 sequence(s) failed")
+    for name in ("a", "c"):
+        m = manifest(out_dir / name)
+        assert m["status"] == "complete" and m["frames_written"] == m["frames_in"]
+    assert manifest(out_dir)["status"] == "incomplete"
+    assert not os.path.exists(out_dir / "nan" / "frame_000000.exr")
+
+
+def test_killed_worker_resumes(scheduler, tmp_path, capsys):
+    """SIGKILL the worker process running the long sequence after its first
+    checkpoints: the scheduler reruns the task, which resumes there."""
+    long = write_sequence(tmp_path / "long.npy", 400, (16, 20), 3)
+    short = write_sequence(tmp_path / "short.npy", 16, (16, 20), 4)
+    opts = ["--device", "cpu", "--quiet", "--chunk", "8", "--checkpoint-seconds", "0", "--writer-threads", "1"]
+    assert main(["correct", long, short, "-o", str(tmp_path / "one"), *opts]) == 0
+    capsys.readouterr()
+    killed = []
+
+    def kill_when_checkpointed():
+        client = distributed.Client(scheduler, set_as_default=False)
+        try:
+            path = tmp_path / "dask" / "long" / "run.json"
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                try:
+                    m = manifest(path.parent)
+                except (OSError, ValueError):
+                    m = None
+                if m and m["status"] == "incomplete" and (m["checkpoint"] or {}).get("frame", 0) >= 32:
+                    busy = [w for w, keys in client.processing().items() if any("long" in str(k) for k in keys)]
+                    if busy:
+                        pid = client.run(os.getpid, workers=busy)[busy[0]]
+                        os.kill(pid, signal.SIGKILL)
+                        killed.append(m["checkpoint"]["frame"])
+                        return
+                time.sleep(0.01)
+        finally:
+            client.close()
+
+    killer = threading.Thread(target=kill_when_checkpointed)
+    killer.start()
+    status = main(["correct", long, short, "-o", str(tmp_path / "dask"), "--scheduler", scheduler, *opts])
+    killer.join()
+    out = capsys.readouterr().out
+    assert killed, "the worker was not killed mid-task (the sequence finished first?)"
+    assert status == 0, out
+    assert "long: 400/400 frames" in out and "(resumed at frame" in out
+    for name in ("long", "short"):
+        assert_same_outputs(tmp_path / "one" / name, tmp_path / "dask" / name)
+    assert not [n for n in os.listdir(tmp_path / "dask" / "long") if n.startswith(".nuc-warp")]
+
+
+def test_scheduler_nowhere_is_one_line(inputs, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(nuc_dist, "CONNECT_TIMEOUT_S", 1.0)
+    t0 = time.monotonic()
+    status = main(["correct", *inputs, "-o", str(tmp_path / "out"), "--scheduler", "tcp://127.0.0.1:9", "--quiet"])
+    assert time.monotonic() - t0 < 20
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2
+    assert len(err) == 1 and err[0].startswith("nuc-warp: error: cannot reach the Dask scheduler at tcp://127.0.0.1:9")
+    assert not os.path.exists(tmp_path / "out")
+
+
+def test_workers_option_checked(inputs, tmp_path, capsys):
+    assert main(["correct", *inputs, "-o", str(tmp_path / "out"), "--workers", "0"]) == 2
+    assert "--workers must be a positive number or 'auto', got '0'" in capsys.readouterr().err
