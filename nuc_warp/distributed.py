@@ -118,10 +118,12 @@ def parse_workers(value: str) -> int | str:
     return n
 
 
-def _local_cluster(workers, cache_dir: str):
+def _local_cluster(workers):
     """A cluster of worker processes on this machine, one thread each, all
-    with one Warp kernel cache. With CUDA devices, worker i sees only device
-    i (round robin); ``auto``: one worker per device, else per CPU core."""
+    with this process's Warp kernel cache (WARP_CACHE_PATH when set, else
+    Warp's per-user default, shared too). With CUDA devices, worker i sees
+    only device i (round robin); ``auto``: one worker per device, else per
+    CPU core."""
     from distributed import Nanny, Scheduler, SpecCluster
 
     gpus = visible_gpus()
@@ -129,7 +131,9 @@ def _local_cluster(workers, cache_dir: str):
         workers = len(gpus) or os.cpu_count() or 1
     specs = {}
     for i in range(workers):
-        env = {"WARP_CACHE_PATH": cache_dir, "OMP_NUM_THREADS": "1"}
+        env = {"OMP_NUM_THREADS": "1"}
+        if os.environ.get("WARP_CACHE_PATH"):
+            env["WARP_CACHE_PATH"] = os.environ["WARP_CACHE_PATH"]
         if gpus:
             env["CUDA_VISIBLE_DEVICES"] = gpus[i % len(gpus)]
         specs[i] = {"cls": Nanny, "options": {"nthreads": 1, "env": env, "silence_logs": 40}}
@@ -210,21 +214,20 @@ def correct_one(spec: dict) -> dict:
     marker = os.path.join(folder, _MARKER.format(token=spec["token"]))
     try:
         os.makedirs(folder, exist_ok=True)
-        rerun = os.path.exists(marker)
-        with open(marker, "w"):
-            pass
         has_manifest = os.path.exists(os.path.join(folder, run_manifest.MANIFEST))
-        if rerun or options["resume"]:  # continue this folder's run when there is one
+        if os.path.exists(marker) or options["resume"]:  # a rerun, or --resume: continue the folder's run
             options["resume"] = has_manifest
             options["overwrite"] = options["overwrite"] and not has_manifest
         reader = open_sequence(spec["input"], **spec["input_options"])
         progress = _Progress(get_worker(), spec["topic"], spec["name"]) if spec["progress"] else False
+        with open(marker, "w"):
+            pass
         try:
             summary = correct_sequences([reader], folder, progress=progress, **options)
-        finally:
+        finally:  # done or failed (a killed worker runs no finally: its marker stays for the rerun)
             if progress:
                 progress.flush()
-        os.remove(marker)
+            os.remove(marker)
         return {"summary": summary.sequences[0], "seconds": summary.seconds, "device": summary.device}
     except InputError as exc:
         return {"error": _one_line(exc)}
@@ -342,13 +345,9 @@ def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, 
             client = _connect(scheduler)
             n_workers = len(client.scheduler_info(n_workers=-1)["workers"])
         else:
-            import warp as wp
-
             from distributed import Client
 
-            wp.init()
-            cluster, n_workers = _local_cluster(workers, os.environ.get("WARP_CACHE_PATH")
-                                                or wp.config.kernel_cache_dir)
+            cluster, n_workers = _local_cluster(workers)
             client = Client(cluster, set_as_default=False)
             if options.get("writer_threads") is None:  # the cores are shared by the workers
                 options["writer_threads"] = max(2, (os.cpu_count() or 1) // n_workers)

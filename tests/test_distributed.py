@@ -159,3 +159,15 @@ def test_scheduler_nowhere_is_one_line(inputs, tmp_path, capsys, monkeypatch):
 def test_workers_option_checked(inputs, tmp_path, capsys):
     assert main(["correct", *inputs, "-o", str(tmp_path / "out"), "--workers", "0"]) == 2
     assert "--workers must be a positive number or 'auto', got '0'" in capsys.readouterr().err
+
+
+def test_worker_path_check(tmp_path):
+    """What each worker checks before any task: inputs it can see, an output root it can write."""
+    seq = write_sequence(tmp_path / "s.npy", 4, (4, 4), 0)
+    assert nuc_dist.check_paths([seq], str(tmp_path / "out")) is None
+    assert os.path.isdir(tmp_path / "out") and not os.listdir(tmp_path / "out")  # the probe is removed
+    gone = str(tmp_path / "gone.npy")
+    assert f"cannot see input {gone} (workers need the same paths" in nuc_dist.check_paths([seq, gone], str(tmp_path))
+    (tmp_path / "file").write_text("x")
+    problem = nuc_dist.check_paths([seq], str(tmp_path / "file" / "out"))
+    assert "cannot write the output root" in problem and str(tmp_path / "file" / "out") in problem
