@@ -214,6 +214,9 @@ def correct_one(spec: dict) -> dict:
     marker = os.path.join(folder, _MARKER.format(token=spec["token"]))
     try:
         os.makedirs(folder, exist_ok=True)
+        for name in os.listdir(folder):  # an earlier batch's, whose worker was stopped (Ctrl-C)
+            if name.startswith(_MARKER.format(token="")) and name != os.path.basename(marker):
+                os.remove(os.path.join(folder, name))
         has_manifest = os.path.exists(os.path.join(folder, run_manifest.MANIFEST))
         if os.path.exists(marker) or options["resume"]:  # a rerun, or --resume: continue the folder's run
             options["resume"] = has_manifest
@@ -315,7 +318,7 @@ def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, 
     for k, path in enumerate(inputs):
         try:
             readers[k] = open_input(path)
-        except InputError as exc:
+        except (InputError, OSError) as exc:
             failures.append((k, SequenceFailure(os.path.splitext(os.path.basename(path.rstrip("/")))[0], "",
                                                 _one_line(exc))))
     failed_names = {k: f.name for k, f in failures}
@@ -338,8 +341,7 @@ def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, 
             raise InputError(f"{os.path.join(outdir, run_manifest.MANIFEST)} exists already (an earlier run): pass "
                              "--resume to continue it or --overwrite to replace it")
 
-    cluster, client = None, None
-    bar = None
+    cluster, client, bar, futures = None, None, None, {}
     try:
         if scheduler is not None:
             client = _connect(scheduler)
@@ -368,7 +370,6 @@ def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, 
         bar = _BatchBar(sum(r.num_frames for r in readers.values()), progress)
         client.subscribe_topic(topic, bar.on_event)
         base = {**options, "overwrite": overwrite, "resume": resume, "method_params": method_params}
-        futures = {}
         start = time.perf_counter()
         for k in sorted(readers):
             spec = {"input": inputs[k], "input_options": dict(input_options or {}), "folder": folders[k],
@@ -395,10 +396,9 @@ def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, 
         seconds = time.perf_counter() - start
         time.sleep(EVENT_INTERVAL_S)  # the last progress events
         client.unsubscribe_topic(topic)
-    except BaseException:
-        if client is not None:
-            for f in list(locals().get("futures", {})):
-                f.cancel()
+    except BaseException:  # Ctrl-C: no new task starts; the local cluster's workers are stopped below
+        for f in futures:
+            f.cancel()
         raise
     finally:
         if bar is not None:
