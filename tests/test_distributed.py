@@ -171,3 +171,13 @@ def test_worker_path_check(tmp_path):
     (tmp_path / "file").write_text("x")
     problem = nuc_dist.check_paths([seq], str(tmp_path / "file" / "out"))
     assert "cannot write the output root" in problem and str(tmp_path / "file" / "out") in problem
+
+
+def test_without_dask_is_one_line(inputs, tmp_path, capsys, monkeypatch):
+    """The core install has no Dask: --workers says which extra to install."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
+    assert main(["correct", *inputs, "-o", str(tmp_path / "out"), "--workers", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["nuc-warp: error: --workers and --scheduler need Dask: pip install 'nuc-warp[distributed]'"]
