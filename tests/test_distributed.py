@@ -181,3 +181,29 @@ def test_without_dask_is_one_line(inputs, tmp_path, capsys, monkeypatch):
     assert main(["correct", *inputs, "-o", str(tmp_path / "out"), "--workers", "2"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["nuc-warp: error: --workers and --scheduler need Dask: pip install 'nuc-warp[distributed]'"]
+
+
+def test_progress_events_feed_one_bar():
+    """A task's counter sends its running frame count; the client's bar sums
+    each sequence's latest count (a rerun restarts at its checkpoint)."""
+
+    class Worker:
+        def __init__(self):
+            self.sent = []
+
+        def log_event(self, topic, msg):
+            self.sent.append((topic, dict(msg)))
+
+    worker = Worker()
+    counter = nuc_dist._Progress(worker, "t", "a")
+    counter.update(5)  # a resumed run: the frames before its checkpoint
+    for _ in range(7):
+        counter.update(1)
+    counter.flush()
+    assert worker.sent[0] == ("t", {"name": "a", "done": 5}) and worker.sent[-1] == ("t", {"name": "a", "done": 12})
+    bar = nuc_dist._BatchBar(40, enabled=False)
+    for _, msg in worker.sent:
+        bar.on_event((0.0, msg))
+    bar.on_event((0.0, {"name": "b", "done": 20}))
+    bar.on_event((0.0, {"name": "b", "done": 8}))  # b's rerun, from its checkpoint at frame 8
+    assert bar.done == {"a": 12, "b": 8}
