@@ -345,7 +345,7 @@ def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, 
     try:
         if scheduler is not None:
             client = _connect(scheduler)
-            n_workers = len(client.scheduler_info(n_workers=-1)["workers"])
+            n_workers = len(client.nthreads())
         else:
             from distributed import Client
 
