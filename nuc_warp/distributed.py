@@ -272,10 +272,9 @@ class _BatchBar:
                 self.bar.refresh()
 
     def write(self, line: str) -> None:
+        """A line above the bar (a sequence done or failed); none with the bar off."""
         if self.bar is not None:
             self.bar.write(line, file=sys.stderr)
-        else:
-            print(line, file=sys.stderr)
 
     def close(self) -> None:
         if self.bar is not None:
@@ -306,7 +305,7 @@ def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, 
         BatchResult; a sequence whose input cannot be opened or whose task
         fails is a failure, the others finish.
     """
-    from .correct import CorrectionSummary, output_folders
+    from .correct import CorrectionSummary
 
     _require_distributed()
     _quiet_logs()
@@ -314,109 +313,145 @@ def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, 
         raise InputError("--resume continues the earlier run, --overwrite replaces it: give one of them")
     if (workers is None) == (scheduler is None):
         raise InputError("give one of --workers and --scheduler")
-    readers, failures = {}, []
-    for k, path in enumerate(inputs):
-        try:
-            readers[k] = open_input(path)
-        except (InputError, OSError) as exc:
-            failures.append((k, SequenceFailure(os.path.splitext(os.path.basename(path.rstrip("/")))[0], "",
-                                                _one_line(exc))))
-    failed_names = {k: f.name for k, f in failures}
-    named = [_Named(readers[k].name if k in readers else failed_names[k], inputs[k]) for k in range(len(inputs))]
-    folders = dict(enumerate(output_folders(named, outdir)))
-    for k, f in failures:
-        f.output = folders[k]
+    plan = _Plan(inputs, outdir, open_input, overwrite, resume)
     if callable(method_params):
-        method_params = method_params([readers[k] for k in sorted(readers)]) if readers else {}
-    if not (overwrite or resume):
-        for k in sorted(readers):
-            for name in (run_manifest.MANIFEST, "parameters.exr"):
-                if os.path.exists(os.path.join(folders[k], name)):
-                    raise InputError(f"{os.path.join(folders[k], name)} exists already (an earlier run): pass "
-                                     "--resume to continue it or --overwrite to replace it")
-    batch_root = len(inputs) > 1
-    if batch_root:
-        old_root = run_manifest.read_manifest(outdir)
-        if old_root is not None and not (overwrite or resume):
-            raise InputError(f"{os.path.join(outdir, run_manifest.MANIFEST)} exists already (an earlier run): pass "
-                             "--resume to continue it or --overwrite to replace it")
-
-    cluster, client, bar, futures = None, None, None, {}
+        method_params = method_params(list(plan.readers.values())) if plan.readers else {}
+    base = {**options, "overwrite": overwrite, "resume": resume, "method_params": method_params}
+    cluster, client = None, None
     try:
-        if scheduler is not None:
-            client = _connect(scheduler)
-            n_workers = len(client.nthreads())
-        else:
-            from distributed import Client
-
-            cluster, n_workers = _local_cluster(workers)
-            client = Client(cluster, set_as_default=False)
-            if options.get("writer_threads") is None:  # the cores are shared by the workers
-                options["writer_threads"] = max(2, (os.cpu_count() or 1) // n_workers)
-        if n_workers < 1:
-            raise InputError(f"the Dask scheduler at {scheduler} has no workers: start some with `dask worker`")
-        files = sorted({f for r in readers.values() for f in r.files})
-        for address, problem in client.run(check_paths, files, os.path.abspath(outdir)).items():
-            if problem:
-                raise InputError(f"{problem} ({address})")
-        if batch_root:
-            if overwrite and old_root is not None and old_root.get("kind") != "batch":
-                run_manifest.remove_earlier_outputs(outdir, old_root, keep=set())
-            run_manifest.write_batch_manifest(outdir, _batch_members(readers, named),
-                                              [folders[k] for k in range(len(inputs))], "incomplete")
-
-        token = uuid.uuid4().hex[:12]
-        topic = f"{TOPIC}-{token}"
-        bar = _BatchBar(sum(r.num_frames for r in readers.values()), progress)
-        client.subscribe_topic(topic, bar.on_event)
-        base = {**options, "overwrite": overwrite, "resume": resume, "method_params": method_params}
-        start = time.perf_counter()
-        for k in sorted(readers):
-            spec = {"input": inputs[k], "input_options": dict(input_options or {}), "folder": folders[k],
-                    "name": readers[k].name, "token": token, "topic": topic, "progress": progress,
-                    "options": base}
-            futures[client.submit(correct_one, spec, key=f"nuc-warp-{readers[k].name}-{token}", pure=False)] = k
-        from distributed import as_completed
-
-        results, device = {}, None
-        for future in as_completed(futures, loop=client.loop):
-            k = futures[future]
-            try:
-                out = future.result()
-            except Exception as exc:  # the task died too often (KilledWorker), or was cancelled
-                out = {"error": _one_line(f"{type(exc).__name__}: {exc}", exc)}
-            if "error" in out:
-                failures.append((k, SequenceFailure(readers[k].name, folders[k], out["error"])))
-                bar.write(f"{readers[k].name}: failed: {out['error']}")
-            else:
-                results[k] = out["summary"]
-                device = device or out["device"]
-                s = out["summary"]
-                bar.write(f"{s.name}: {s.frames_written}/{s.frames_in} frames done ({out['seconds']:.1f} s)")
-        seconds = time.perf_counter() - start
-        time.sleep(EVENT_INTERVAL_S)  # the last progress events
-        client.unsubscribe_topic(topic)
-    except BaseException:  # Ctrl-C: no new task starts; the local cluster's workers are stopped below
-        for f in futures:
-            f.cancel()
-        raise
+        client, cluster, n_workers = _start_client(workers, scheduler, base)
+        plan.check_workers(client)
+        plan.start()
+        results, seconds = _run_tasks(client, plan, base, dict(input_options or {}), progress)
     finally:
-        if bar is not None:
-            bar.close()
         if client is not None:
             client.close()
         if cluster is not None:
             cluster.close()
-
-    summary = CorrectionSummary(options.get("method", "lms"), device or str(options.get("device") or "-"))
-    summary.sequences = [results[k] for k in sorted(results)]
+    summary = CorrectionSummary(options.get("method", "lms"), next((r["device"] for r in results.values()), "-"))
+    summary.sequences = [results[k]["summary"] for k in sorted(results)]
     summary.seconds = seconds
-    failures.sort(key=lambda kf: kf[0])
-    if batch_root:
-        run_manifest.write_batch_manifest(outdir, _batch_members(readers, named),
-                                          [folders[k] for k in range(len(inputs))],
-                                          "incomplete" if failures else "complete")
-    return BatchResult(summary, [f for _, f in failures], n_workers)
+    plan.finish()
+    return BatchResult(summary, [f for _, f in sorted(plan.failures, key=lambda kf: kf[0])], n_workers)
+
+
+class _Plan:
+    """The batch on the client: the inputs opened (an input that cannot be
+    opened is a failure), their folders, and the checks and root manifest of
+    the one-process batch."""
+
+    def __init__(self, inputs, outdir, open_input, overwrite, resume):
+        from .correct import output_folders
+
+        self.inputs, self.outdir = inputs, outdir
+        self.readers, self.failures = {}, []
+        for k, path in enumerate(inputs):
+            try:
+                self.readers[k] = open_input(path)
+            except (InputError, OSError) as exc:
+                name = os.path.splitext(os.path.basename(path.rstrip("/")))[0]
+                self.failures.append((k, SequenceFailure(name, "", _one_line(exc))))
+        failed = {k: f.name for k, f in self.failures}
+        self.named = [_Named(self.readers[k].name if k in self.readers else failed[k], p)
+                      for k, p in enumerate(inputs)]
+        self.folders = output_folders(self.named, outdir)
+        for k, f in self.failures:
+            f.output = self.folders[k]
+        self.batch_root = len(inputs) > 1
+        self.old_root = run_manifest.read_manifest(outdir) if self.batch_root else None
+        self.overwrite = overwrite
+        if overwrite or resume:
+            return
+        for k in self.readers:
+            for name in (run_manifest.MANIFEST, "parameters.exr"):
+                if os.path.exists(os.path.join(self.folders[k], name)):
+                    raise InputError(f"{os.path.join(self.folders[k], name)} exists already (an earlier run): pass "
+                                     "--resume to continue it or --overwrite to replace it")
+        if self.old_root is not None:
+            raise InputError(f"{os.path.join(outdir, run_manifest.MANIFEST)} exists already (an earlier run): pass "
+                             "--resume to continue it or --overwrite to replace it")
+
+    def check_workers(self, client) -> None:
+        """Every worker can read the inputs and write the output root."""
+        files = sorted({f for r in self.readers.values() for f in r.files})
+        for address, problem in client.run(check_paths, files, os.path.abspath(self.outdir)).items():
+            if problem:
+                raise InputError(f"{problem} ({address})")
+
+    def start(self) -> None:
+        if self.batch_root:
+            if self.overwrite and self.old_root is not None and self.old_root.get("kind") != "batch":
+                run_manifest.remove_earlier_outputs(self.outdir, self.old_root, keep=set())  # a single run's
+            self._write_root("incomplete")
+
+    def finish(self) -> None:
+        if self.batch_root:
+            self._write_root("incomplete" if self.failures else "complete")
+
+    def _write_root(self, status: str) -> None:
+        members = [self.readers.get(k, n) for k, n in enumerate(self.named)]
+        run_manifest.write_batch_manifest(self.outdir, members, self.folders, status)
+
+
+def _start_client(workers, scheduler, options) -> tuple:
+    """``(client, cluster or None, number of workers)``; a local cluster
+    shares the CPU cores among its workers' EXR writers."""
+    from distributed import Client
+
+    cluster = None
+    if scheduler is not None:
+        client = _connect(scheduler)
+    else:
+        cluster, n = _local_cluster(workers)
+        client = Client(cluster, set_as_default=False)
+        if options.get("writer_threads") is None:
+            options["writer_threads"] = max(2, (os.cpu_count() or 1) // n)
+    n_workers = len(client.nthreads())
+    if n_workers < 1:
+        client.close()
+        raise InputError(f"the Dask scheduler at {scheduler} has no workers: start some with `dask worker`")
+    return client, cluster, n_workers
+
+
+def _run_tasks(client, plan, options, input_options, progress) -> tuple:
+    """Submit one task per opened input and collect them as they complete:
+    ``({index: task result}, seconds)``; failed tasks go to ``plan.failures``."""
+    from distributed import as_completed
+
+    token = uuid.uuid4().hex[:12]
+    topic = f"{TOPIC}-{token}"
+    bar = _BatchBar(sum(r.num_frames for r in plan.readers.values()), progress)
+    client.subscribe_topic(topic, bar.on_event)
+    futures, results = {}, {}
+    start = time.perf_counter()
+    try:
+        for k, reader in sorted(plan.readers.items()):
+            spec = {"input": plan.inputs[k], "input_options": input_options, "folder": plan.folders[k],
+                    "name": reader.name, "token": token, "topic": topic, "progress": progress, "options": options}
+            futures[client.submit(correct_one, spec, key=f"nuc-warp-{reader.name}-{token}", pure=False)] = k
+        for future in as_completed(futures, loop=client.loop):
+            k, name = futures[future], plan.readers[futures[future]].name
+            try:
+                out = future.result()
+            except Exception as exc:  # the task's workers died too often (KilledWorker), or it was cancelled
+                out = {"error": _one_line(f"{type(exc).__name__}: {exc}", exc)}
+            if "error" in out:
+                plan.failures.append((k, SequenceFailure(name, plan.folders[k], out["error"])))
+                bar.write(f"{name}: failed: {out['error']}")
+            else:
+                results[k] = out
+                s = out["summary"]
+                bar.write(f"{name}: {s.frames_written}/{s.frames_in} frames done ({out['seconds']:.1f} s)")
+        seconds = time.perf_counter() - start
+        time.sleep(EVENT_INTERVAL_S)  # the last progress events
+        client.unsubscribe_topic(topic)
+        return results, seconds
+    except BaseException:  # Ctrl-C: no new task starts; a local cluster's workers are stopped by the caller
+        for f in futures:
+            f.cancel()
+        raise
+    finally:
+        bar.close()
 
 
 @dataclass
@@ -426,6 +461,3 @@ class _Named:
     name: str
     path: str = ""
 
-
-def _batch_members(readers, named) -> list:
-    return [readers.get(k, n) for k, n in enumerate(named)]
