@@ -207,3 +207,25 @@ def test_progress_events_feed_one_bar():
     bar.on_event((0.0, {"name": "b", "done": 20}))
     bar.on_event((0.0, {"name": "b", "done": 8}))  # b's rerun, from its checkpoint at frame 8
     assert bar.done == {"a": 12, "b": 8}
+
+
+def test_resume_after_a_stopped_batch(scheduler, inputs, tmp_path, capsys):
+    """--resume after a batch was stopped: a complete sequence is left as it is
+    (an earlier batch's task marker removed), one never started starts at frame 0."""
+    opts = ["--scheduler", scheduler, "--device", "cpu", "--quiet", "--chunk", "8"]
+    out_dir = tmp_path / "out"
+    assert main(["correct", *inputs, "-o", str(out_dir), *opts]) == 0
+    assert main(["correct", inputs[2], "-o", str(tmp_path / "c_alone"), "--device", "cpu", "--quiet",
+                 "--chunk", "8"]) == 0
+    capsys.readouterr()
+    (out_dir / "a" / ".nuc-warp-task-0123456789ab").write_text("")  # a stopped worker's
+    for name in os.listdir(out_dir / "c"):
+        os.remove(out_dir / "c" / name)
+    os.rmdir(out_dir / "c")
+    assert main(["correct", *inputs, "-o", str(out_dir), "--resume", *opts]) == 0
+    out = capsys.readouterr().out
+    assert "a: 24/24 frames -> " in out and "(complete already: nothing to do)" in out
+    assert "c: 16/16 frames -> " in out
+    assert not [n for n in os.listdir(out_dir / "a") if n.startswith(".nuc-warp-task")]
+    assert_same_outputs(tmp_path / "c_alone", out_dir / "c")
+    assert manifest(out_dir)["status"] == "complete"
