@@ -195,3 +195,84 @@ def statistical_noise_covariance(a, block, t_min, t_max, noise_var):
     out = np.empty(a.shape + (2, 2))
     out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = var_a, -c * var_a, -c * var_a, var_b
     return out
+
+
+def kalman_observation_noise(a, block, t_min, t_max, noise_var):
+    """R = diag(R11, R22) of the Kalman filter's observation
+    z = [sqrt(s^2 - s_v^2)/s_T, ybar] (docs/kalman.md), float64 (..., 2):
+    with s_T^2 = (Tmax - Tmin)^2/12 and s^2 the unbiased block variance,
+    R11 = Var s^2 / (4 a^2 s_T^4) (delta method; Var s^2 as in
+    ``statistical_noise_covariance``, its 1/L term gives
+    a^2/(5L) + s_v^2/(L s_T^2) + s_v^4/(2 L a^2 s_T^4)), R22 = (a^2 s_T^2 + s_v^2)/L."""
+    a = np.asarray(a, dtype=np.float64)
+    st2 = (t_max - t_min) ** 2 / 12.0
+    su2 = a * a * st2
+    var_y = su2 + noise_var
+    var_s2 = (0.8 * su2**2 + 4 * su2 * noise_var + 2 * noise_var**2) / block + 2 * var_y**2 / (block * (block - 1))
+    return np.stack([var_s2 / (4 * a * a * st2 * st2), var_y / block], axis=-1)
+
+
+def kalman_block(x, p, mean, m2, count, phi, q, m, t_min, t_max, noise_var, min_gain=1e-3):
+    """One block of the Kalman filter, float64 NumPy (kernels/kalman.py does the same).
+
+    Args:
+        x: (N, 2) filtered [a, b] of the previous block; p: (N, 2, 2) its covariance.
+        mean, m2: (N,) the block's mean of y and sum of squared deviations (count frames).
+        phi (2, 2), q (2, 2), m (2,): the model X_k - m = phi (X_{k-1} - m) + w, Cov w = q.
+
+    Returns:
+        (x, p, invalid): the update; invalid pixels (s^2 - s_v^2 <= 0 or the
+        observed gain <= min_gain) keep the prediction.
+    """
+    phi, q, m = (np.asarray(v, dtype=np.float64) for v in (phi, q, m))
+    xp = m + (x - m) @ phi.T
+    pp = phi @ p @ phi.T + q
+    st = (t_max - t_min) / np.sqrt(12.0)
+    tbar = 0.5 * (t_min + t_max)
+    signal = m2 / (count - 1.0) - noise_var
+    z1 = np.sqrt(np.maximum(signal, 0.0)) / st
+    valid = (signal > 0) & (z1 > min_gain)
+    z = np.stack([z1, mean], axis=-1)
+    h = np.array([[1.0, 0.0], [tbar, 1.0]])
+    r = kalman_observation_noise(np.maximum(xp[:, 0], min_gain), count, t_min, t_max, noise_var)
+    s = h @ pp @ h.T
+    s[:, 0, 0] += r[:, 0]
+    s[:, 1, 1] += r[:, 1]
+    k = pp @ h.T @ np.linalg.inv(s)
+    innov = z - xp @ h.T
+    xu = xp + np.einsum("nij,nj->ni", k, innov)
+    ikh = np.eye(2) - k @ h
+    rk = k * r[:, None, :]  # K R
+    pu = ikh @ pp @ np.swapaxes(ikh, 1, 2) + rk @ np.swapaxes(k, 1, 2)
+    pu = 0.5 * (pu + np.swapaxes(pu, 1, 2))
+    x_out = np.where(valid[:, None], xu, xp)
+    p_out = np.where(valid[:, None, None], pu, pp)
+    return x_out, p_out, ~valid
+
+
+def kalman_filter(frames, block, phi, q, m, t_min, t_max, noise_var, p0=None, min_gain=1e-3):
+    """The whole filter over frames (T, N) in float64: the estimate after each
+    block, (K, N, 2), starting from x = m and P = p0 (default: the stationary
+    covariance of the model)."""
+    frames = np.asarray(frames, dtype=np.float64)
+    n = frames.shape[1]
+    x = np.tile(np.asarray(m, dtype=np.float64), (n, 1))
+    p0 = stationary_model_covariance(phi, q) if p0 is None else np.asarray(p0, dtype=np.float64)
+    p = np.tile(p0, (n, 1, 1))
+    out = []
+    for k0 in range(0, frames.shape[0] - 1, block):
+        y = frames[k0:k0 + block]
+        if y.shape[0] < 2:
+            break
+        mu = y.mean(axis=0)
+        x, p, _ = kalman_block(x, p, mu, ((y - mu) ** 2).sum(axis=0), float(y.shape[0]), phi, q, m, t_min, t_max,
+                               noise_var, min_gain)
+        out.append(x.copy())
+    return np.array(out)
+
+
+def stationary_model_covariance(phi, q):
+    """Sigma = phi Sigma phi' + q (spectral radius of phi < 1)."""
+    phi, q = np.asarray(phi, dtype=np.float64), np.asarray(q, dtype=np.float64)
+    sigma = np.linalg.solve(np.eye(4) - np.kron(phi, phi), q.ravel()).reshape(2, 2)
+    return 0.5 * (sigma + sigma.T)

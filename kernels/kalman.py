@@ -1,0 +1,165 @@
+"""Kalman filter of the detector parameters X = [a, b] over blocks (issue 11).
+
+Model per pixel: X_k - m = Phi (X_{k-1} - m) + w_k, Cov w = Q. Observation of
+block k (L frames, mean ybar and unbiased variance s^2 from the statistical
+method's block moments, kernels/block_stats.py):
+
+    z = [sqrt(s^2 - s_v^2)/s_T, ybar] = H X + r,   H = [[1, 0], [Tbar, 1]],
+    R = diag(R11, (a^2 s_T^2 + s_v^2)/L),   R11 = Var s^2 / (4 a^2 s_T^4)
+
+with Tbar = (Tmin + Tmax)/2, s_T^2 = (Tmax - Tmin)^2/12 and a from the
+prediction (docs/kalman.md derives R). Per block: predict X- = m + Phi (X^ - m),
+P- = Phi P Phi' + Q; update K = P- H' (H P- H' + R)^-1, X^ = X- + K (z - H X-),
+P = (I - K H) P- (I - K H)' + K R K' (Joseph form).
+
+The state is float32 (a, b and the 3 numbers of the symmetric P); the
+predict/update runs in float64. P stays symmetric positive definite: it is
+stored as its 3 distinct entries (symmetric by construction; the Joseph form
+is symmetrised before storing), its diagonal is floored at P_FLOOR and its
+off-diagonal shrunk so that det P >= DET_FLOOR * Paa * Pbb.
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+P_FLOOR = 1e-30
+DET_FLOOR = 1e-6
+
+
+@wp.kernel
+def kalman_finish_block(
+    count: float,
+    t_min: float,
+    t_max: float,
+    noise_var: float,
+    min_gain: float,
+    phi_aa: wp.float64,
+    phi_ab: wp.float64,
+    phi_ba: wp.float64,
+    phi_bb: wp.float64,
+    q_aa: wp.float64,
+    q_ab: wp.float64,
+    q_bb: wp.float64,
+    m_a: wp.float64,
+    m_b: wp.float64,
+    shift: wp.array(dtype=wp.float32),
+    mean: wp.array(dtype=wp.float32),
+    m2: wp.array(dtype=wp.float32),
+    detector_gain: wp.array(dtype=wp.float32),
+    detector_offset: wp.array(dtype=wp.float32),
+    p_aa: wp.array(dtype=wp.float32),
+    p_ab: wp.array(dtype=wp.float32),
+    p_bb: wp.array(dtype=wp.float32),
+    gain: wp.array(dtype=wp.float32),
+    offset: wp.array(dtype=wp.float32),
+    invalid: wp.array(dtype=wp.int32),
+):
+    """Predict and update one block's estimate; resets the moments. Launch over B*H*W.
+
+    Args:
+        count: frames in the block (>= 2); t_min, t_max, noise_var, min_gain:
+            as ``block_stats.finish_block``.
+        phi_*, q_*, m_*: the model, array-wide.
+        shift, mean, m2: block moments (``block_stats.accumulate_moments``);
+            mean and m2 zeroed on return.
+        detector_gain, detector_offset: X^ = [a, b], in/out.
+        p_aa, p_ab, p_bb: its covariance P, in/out.
+        gain, offset: the correction 1/a, -b/a, out.
+        invalid: 1 where s^2 <= s_v^2 or the observed gain <= min_gain: the
+            pixel keeps the prediction (X-, P-).
+    """
+    i = wp.tid()
+    one = wp.float64(1.0)
+    half = wp.float64(0.5)
+    n = wp.float64(count)
+    # predict
+    da = wp.float64(detector_gain[i]) - m_a
+    db = wp.float64(detector_offset[i]) - m_b
+    xa = m_a + phi_aa * da + phi_ab * db
+    xb = m_b + phi_ba * da + phi_bb * db
+    pa = wp.float64(p_aa[i])
+    pc = wp.float64(p_ab[i])
+    pb = wp.float64(p_bb[i])
+    # Phi P: rows (u00, u01), (u10, u11); then (Phi P) Phi'
+    u00 = phi_aa * pa + phi_ab * pc
+    u01 = phi_aa * pc + phi_ab * pb
+    u10 = phi_ba * pa + phi_bb * pc
+    u11 = phi_ba * pc + phi_bb * pb
+    ma = u00 * phi_aa + u01 * phi_ab + q_aa
+    mc = half * ((u00 * phi_ba + u01 * phi_bb) + (u10 * phi_aa + u11 * phi_ab)) + q_ab
+    mb = u10 * phi_ba + u11 * phi_bb + q_bb
+    # observation
+    st2 = wp.float64(t_max - t_min) * wp.float64(t_max - t_min) / wp.float64(12.0)
+    tbar = half * (wp.float64(t_min) + wp.float64(t_max))
+    nv = wp.float64(noise_var)
+    signal = wp.float64(m2[i]) / (n - one) - nv
+    ybar = wp.float64(shift[i]) + wp.float64(mean[i])
+    z1 = wp.sqrt(wp.max(signal, wp.float64(0.0)) / st2)
+    bad = 1
+    oa = xa
+    ob = xb
+    oaa = ma
+    oab = mc
+    obb = mb
+    if signal > wp.float64(0.0) and z1 > wp.float64(min_gain) and wp.isfinite(z1) and wp.isfinite(ybar):
+        bad = 0
+        a = wp.max(xa, wp.float64(min_gain))
+        su2 = a * a * st2
+        var_y = su2 + nv
+        var_s2 = (wp.float64(0.8) * su2 * su2 + wp.float64(4.0) * su2 * nv + wp.float64(2.0) * nv * nv) / n \
+            + wp.float64(2.0) * var_y * var_y / (n * (n - one))
+        r1 = var_s2 / (wp.float64(4.0) * a * a * st2 * st2)
+        r2 = var_y / n
+        # H P- = [[ma, mc], [tbar ma + mc, tbar mc + mb]]; S = H P- H' + R
+        hp10 = tbar * ma + mc
+        hp11 = tbar * mc + mb
+        s00 = ma + r1
+        s01 = hp10
+        s11 = tbar * hp10 + hp11 + r2
+        det = s00 * s11 - s01 * s01
+        # K = P- H' S^-1, P- H' = (H P-)' = [[ma, hp10], [mc, hp11]]
+        i00 = s11 / det
+        i01 = -s01 / det
+        i11 = s00 / det
+        k00 = ma * i00 + hp10 * i01
+        k01 = ma * i01 + hp10 * i11
+        k10 = mc * i00 + hp11 * i01
+        k11 = mc * i01 + hp11 * i11
+        e1 = z1 - xa
+        e2 = ybar - (tbar * xa + xb)
+        oa = xa + k00 * e1 + k01 * e2
+        ob = xb + k10 * e1 + k11 * e2
+        # Joseph form: A = I - K H = [[1 - k00 - k01 tbar, -k01], [-k10 - k11 tbar, 1 - k11]]
+        a00 = one - k00 - k01 * tbar
+        a01 = -k01
+        a10 = -k10 - k11 * tbar
+        a11 = one - k11
+        v00 = a00 * ma + a01 * mc
+        v01 = a00 * mc + a01 * mb
+        v10 = a10 * ma + a11 * mc
+        v11 = a10 * mc + a11 * mb
+        oaa = v00 * a00 + v01 * a01 + k00 * k00 * r1 + k01 * k01 * r2
+        oab = half * ((v00 * a10 + v01 * a11) + (v10 * a00 + v11 * a01)) + k00 * k10 * r1 + k01 * k11 * r2
+        obb = v10 * a10 + v11 * a11 + k10 * k10 * r1 + k11 * k11 * r2
+    # keep P symmetric positive definite in float32
+    floor = wp.float64(1e-30)
+    oaa = wp.max(oaa, floor)
+    obb = wp.max(obb, floor)
+    lim = wp.sqrt((one - wp.float64(1e-6)) * oaa * obb)
+    oab = wp.clamp(oab, -lim, lim)
+    if not (wp.isfinite(oa) and wp.isfinite(ob)):
+        oa = xa
+        ob = xb
+        bad = 1
+    detector_gain[i] = wp.float32(oa)
+    detector_offset[i] = wp.float32(ob)
+    p_aa[i] = wp.float32(oaa)
+    p_ab[i] = wp.float32(oab)
+    p_bb[i] = wp.float32(obb)
+    g = one / wp.max(oa, wp.float64(min_gain))
+    gain[i] = wp.float32(g)
+    offset[i] = wp.float32(-ob * g)
+    invalid[i] = bad
+    mean[i] = 0.0
+    m2[i] = 0.0

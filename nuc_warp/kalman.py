@@ -1,0 +1,146 @@
+"""Kalman-filter NUC with the generalized Gauss-Markov model (issue 11).
+
+The detector parameters X = [a, b] of each pixel follow
+X_k - m = Phi (X_{k-1} - m) + w_k, Cov w_k = Q (one step per block of L
+frames). Each block's moments (the statistical method's kernels) give the
+observation z = [sqrt(s^2 - s_v^2)/s_T, ybar] = H X + r; kernels/kalman.py
+predicts and updates per pixel at the block's end. docs/kalman.md derives it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .errors import InputError
+from .kernels import kalman as kalman_kernels
+from .statistical import StatisticalEstimator
+
+MODELS = ("generalized", "diagonal")
+
+
+def stationary_model_covariance(phi, q) -> np.ndarray:
+    """Sigma with Sigma = Phi Sigma Phi' + Q; InputError unless spectral radius(Phi) < 1."""
+    phi, q = np.asarray(phi, dtype=np.float64), np.asarray(q, dtype=np.float64)
+    if np.abs(np.linalg.eigvals(phi)).max() >= 1.0:
+        raise InputError(f"the Kalman model's phi {phi.tolist()} has a spectral radius >= 1 (not stationary)")
+    sigma = np.linalg.solve(np.eye(4) - np.kron(phi, phi), q.ravel()).reshape(2, 2)
+    return 0.5 * (sigma + sigma.T)
+
+
+def check_model(phi, q, mean) -> tuple:
+    """(phi (2, 2), q (2, 2), mean (2,)) float64, checked: finite, Q symmetric
+    positive semi-definite, m_a > 0."""
+    try:
+        phi = np.asarray(phi, dtype=np.float64).reshape(2, 2)
+        q = np.asarray(q, dtype=np.float64)
+        q = np.array([[q[0], q[1]], [q[1], q[2]]]) if q.shape == (3,) else q.reshape(2, 2)
+        mean = np.asarray(mean, dtype=np.float64).reshape(2)
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"Kalman model: phi is 4 numbers, q 3 (qaa qab qbb), mean 2 ({exc})") from None
+    if not (np.isfinite(phi).all() and np.isfinite(q).all() and np.isfinite(mean).all()):
+        raise InputError("Kalman model: phi, q and mean must be finite")
+    q = 0.5 * (q + q.T)
+    if q[0, 0] < 0 or q[1, 1] < 0 or q[0, 0] * q[1, 1] - q[0, 1] ** 2 < -1e-12 * max(q[0, 0] * q[1, 1], 1e-300):
+        raise InputError(f"Kalman model: q must be positive semi-definite, got {q.tolist()}")
+    if not mean[0] > 0:
+        raise InputError(f"Kalman model: the mean gain must be > 0, got {mean[0]}")
+    return phi, q, mean
+
+
+def diagonal_model(sigma, alpha: float, beta: float) -> tuple:
+    """The uncorrelated model of Torres & Hayat: Phi = diag(alpha, beta),
+    Q = diag((1 - alpha^2) s_a^2, (1 - beta^2) s_b^2) from the variances in sigma."""
+    sigma = np.asarray(sigma, dtype=np.float64)
+    return (np.diag([alpha, beta]),
+            np.diag([(1 - alpha**2) * sigma[0, 0], (1 - beta**2) * sigma[1, 1]]))
+
+
+def model_from_fit(array_fit: dict, kind: str = "generalized") -> tuple:
+    """(phi, q) from an array-level fit of nuc_warp.model.fit_model (its "array"
+    entry, with "phi", "q", "diagonal"): generalized uses Phi and
+    Q = Sigma - Phi Sigma Phi'; diagonal uses (alpha, beta) and the stationary
+    variances of the generalized fit."""
+    if kind not in MODELS:
+        raise InputError(f"--kalman-model must be one of {MODELS}, got '{kind}'")
+    phi = np.asarray(array_fit["phi"], dtype=np.float64)
+    q = np.asarray(array_fit["q"], dtype=np.float64)
+    if kind == "generalized":
+        return phi, q
+    sigma = stationary_model_covariance(phi, q)
+    alpha, beta = (float(v) for v in np.asarray(array_fit["diagonal"]))
+    return diagonal_model(sigma, alpha, beta)
+
+
+class KalmanEstimator(StatisticalEstimator):
+    """The statistical method's block moments filtered by a per-pixel Kalman
+    filter over blocks.
+
+    Args:
+        batch, height, width, device, block, t_min, t_max, noise_var, causal,
+            min_gain: as ``StatisticalEstimator`` (no smoothing: the filter
+            does that).
+        phi: (2, 2) transition of X - m per block; q: (2, 2) or (qaa, qab,
+            qbb) the driving covariance; mean: m = (m_a, m_b), array-wide.
+        p0: (2, 2) covariance of the initial state X = m (default: the
+            model's stationary covariance Sigma = Phi Sigma Phi' + Q).
+
+    Before the first block the correction uses the prior m. Invalid pixels
+    of a block (variance not above s_v^2) keep the prediction and are
+    counted in ``invalid_counts``.
+
+    Attributes (beyond ``StatisticalEstimator``'s):
+        p_aa, p_ab, p_bb: the filtered covariance P, wp.array float32 (B*H*W,).
+    """
+
+    method = "kalman"
+    kernel_modules = StatisticalEstimator.kernel_modules + (kalman_kernels,)
+    state_arrays = StatisticalEstimator.state_arrays + ("p_aa", "p_ab", "p_bb")
+
+    def __init__(self, batch, height, width, device=None, *, phi=((0.9, 0.0), (0.0, 0.9)),
+                 q=((1e-4, 0.0), (0.0, 1e-4)), mean=(1.0, 0.0), p0=None, block: int = 64,
+                 t_min: float | None = None, t_max: float | None = None, noise_var: float = 0.0,
+                 causal: bool = True, min_gain: float = 1e-3):
+        super().__init__(batch, height, width, device, block=block, t_min=t_min, t_max=t_max, noise_var=noise_var,
+                         smoothing=0.0, causal=causal, min_gain=min_gain)
+        self.phi, self.q, self.mean_x = check_model(phi, q, mean)
+        if p0 is None:
+            p0 = stationary_model_covariance(self.phi, self.q)
+        p0 = np.asarray(p0, dtype=np.float64).reshape(2, 2)
+        n, dev = self.num_pixels, self.device
+        self.p_aa = wp.full(n, float(p0[0, 0]), dtype=wp.float32, device=dev)
+        self.p_ab = wp.full(n, float(0.5 * (p0[0, 1] + p0[1, 0])), dtype=wp.float32, device=dev)
+        self.p_bb = wp.full(n, float(p0[1, 1]), dtype=wp.float32, device=dev)
+        ma, mb = (float(v) for v in self.mean_x)
+        self.detector_gain.fill_(ma)
+        self.detector_offset.fill_(mb)
+        self.gain.fill_(1.0 / ma)
+        self.offset.fill_(-mb / ma)
+
+    @property
+    def parameters(self) -> dict:
+        return {"block": self.block, "t_min": self.t_min, "t_max": self.t_max, "noise_var": self.noise_var,
+                "causal": self.causal, "phi": self.phi.tolist(), "q": self.q.tolist(),
+                "mean": self.mean_x.tolist()}
+
+    def _finish_block(self):
+        n = float(self.in_block)
+        if self.t_min is None:
+            self.t_min, self.t_max = self._estimate_range(n)
+        phi, q, m = self.phi, self.q, self.mean_x
+        wp.launch(kalman_kernels.kalman_finish_block, self.num_pixels,
+                  inputs=[n, self.t_min, self.t_max, self.noise_var, self.min_gain,
+                          float(phi[0, 0]), float(phi[0, 1]), float(phi[1, 0]), float(phi[1, 1]),
+                          float(q[0, 0]), float(q[0, 1]), float(q[1, 1]), float(m[0]), float(m[1]),
+                          self.shift, self.mean, self.m2],
+                  outputs=[self.detector_gain, self.detector_offset, self.p_aa, self.p_ab, self.p_bb, self.gain,
+                           self.offset, self.invalid], device=self.device)
+        self.invalid_counts.append(self.invalid.numpy().reshape(self.batch, -1).sum(axis=1))
+        self.last_block_frames = int(n)
+        self.in_block = 0
+        self._notify()
+
+    def covariance(self) -> np.ndarray:
+        """P per pixel, float64 (B*H*W, 2, 2)."""
+        a, c, b = (v.numpy().astype(np.float64) for v in (self.p_aa, self.p_ab, self.p_bb))
+        return np.stack([np.stack([a, c], -1), np.stack([c, b], -1)], -2)

@@ -1,0 +1,125 @@
+"""Kalman-filter NUC (issue 11): the kernel vs the float64 NumPy reference,
+the observation noise vs a Monte Carlo, the P- -> infinity limit."""
+
+import numpy as np
+import pytest
+
+from nuc_warp import InputError, StatisticalEstimator
+from nuc_warp.estimator import collect_history, to_device_frames
+from nuc_warp.kalman import KalmanEstimator, diagonal_model, stationary_model_covariance
+from nuc_warp.reference import kalman_filter, kalman_observation_noise
+from nuc_warp.simulate import simulate_sequence
+
+PHI = ((0.9, -0.3), (0.1, 0.8))
+T_MIN, T_MAX, NOISE = 0.2, 0.7, 0.002
+
+
+def drift_sequence(blocks=30, block=100, drive=0.02, height=16, width=20, seed=5):
+    sim = simulate_sequence(blocks * block, height, width, block_length=block, phi=PHI, drive_std=(drive, drive),
+                            mean=(1.0, 0.05), scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE,
+                            bits=None, seed=seed)
+    return sim, sim.frames.astype(np.float32)
+
+
+def true_q(drive):
+    return np.diag([drive**2, drive**2])
+
+
+@pytest.mark.parametrize("block", [25, 100])
+def test_observation_noise_matches_monte_carlo(block):
+    # z1 = sqrt(s^2 - s_v^2)/s_T over L uniform samples plus read noise:
+    # its variance vs R11, and ybar's vs R22 (200 000 blocks: 0.3 % sampling error)
+    rng = np.random.default_rng(7)
+    a, b, noise = 1.1, 0.05, 0.02
+    y = a * rng.uniform(T_MIN, T_MAX, (block, 200_000)) + b + rng.normal(0.0, noise, (block, 200_000))
+    st = (T_MAX - T_MIN) / np.sqrt(12.0)
+    z1 = np.sqrt(np.maximum(y.var(axis=0, ddof=1) - noise**2, 0.0)) / st
+    r = kalman_observation_noise(a, block, T_MIN, T_MAX, noise**2)
+    assert z1.var() == pytest.approx(r[0], rel=0.03)
+    assert y.mean(axis=0).var() == pytest.approx(r[1], rel=0.02)
+    # Cov(z1, ybar) ~ 0 (the uniform's third central moment is 0)
+    assert abs(np.corrcoef(z1, y.mean(axis=0))[0, 1]) < 0.01
+
+
+def test_kernel_matches_numpy_reference_over_30_blocks(device):
+    sim, frames = drift_sequence()
+    q = true_q(0.02)
+    est = KalmanEstimator(1, 16, 20, device, phi=PHI, q=q, mean=(1.0, 0.05), block=100, t_min=T_MIN, t_max=T_MAX,
+                          noise_var=NOISE**2)
+    history = collect_history(est)
+    est.process(to_device_frames(frames, device))
+    assert len(history) == 30
+    ref = kalman_filter(frames.reshape(frames.shape[0], -1), 100, PHI, q, (1.0, 0.05), T_MIN, T_MAX, NOISE**2)
+    got_a = np.array([h[0].ravel() for h in history])
+    got_b = np.array([h[1].ravel() for h in history])
+    np.testing.assert_allclose(got_a, ref[:, :, 0], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(got_b, ref[:, :, 1], rtol=0, atol=1e-5)
+    p = est.covariance()
+    assert (p[:, 0, 0] > 0).all() and (np.linalg.det(p) > 0).all()
+    # the filter beats the block estimate vs the truth
+    assert np.abs(got_a[5:] - sim.gain[5:].reshape(25, -1)).mean() < 0.05
+
+
+def test_infinite_prior_returns_the_statistical_estimate(device):
+    # P- -> infinity: K -> H^-1, a = sqrt(s^2 - s_v^2)/s_T and b = ybar - a Tbar
+    _, frames = drift_sequence(blocks=3)
+    big = np.diag([1e12, 1e12])
+    kal = KalmanEstimator(1, 16, 20, device, phi=PHI, q=big, mean=(1.0, 0.05), p0=big, block=100, t_min=T_MIN,
+                          t_max=T_MAX, noise_var=NOISE**2)
+    stat = StatisticalEstimator(1, 16, 20, device, block=100, t_min=T_MIN, t_max=T_MAX, noise_var=NOISE**2)
+    hk, hs = collect_history(kal), collect_history(stat)
+    kal.process(to_device_frames(frames, device))
+    stat.process(to_device_frames(frames, device))
+    assert len(hk) == len(hs) == 3
+    for (ka, kb), (sa, sb) in zip(hk, hs):
+        np.testing.assert_allclose(ka, sa, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(kb, sb, rtol=0, atol=1e-6)
+
+
+def test_invalid_pixels_keep_the_prediction(device):
+    _, frames = drift_sequence(blocks=2)
+    frames[:, 3, 4] = 0.0  # dead
+    m = (1.0, 0.05)
+    est = KalmanEstimator(1, 16, 20, device, phi=PHI, q=true_q(0.02), mean=m, block=100, t_min=T_MIN, t_max=T_MAX,
+                          noise_var=NOISE**2)
+    corrected = est.process(to_device_frames(frames, device)).numpy()
+    assert np.isfinite(corrected).all()
+    assert [c.tolist() for c in est.invalid_counts] == [[1], [1]]
+    a, b = est.parameter_maps()
+    # the prediction from X = m stays m
+    assert a[0, 3, 4] == pytest.approx(m[0], abs=1e-6) and b[0, 3, 4] == pytest.approx(m[1], abs=1e-6)
+    assert est.invalid_mask()[0, 3, 4] == 1 and est.invalid_mask().sum() == 1
+
+
+def test_noncausal_uses_the_blocks_own_estimate_and_state_round_trips(device):
+    _, frames = drift_sequence(blocks=2)
+    est = KalmanEstimator(1, 16, 20, device, phi=PHI, q=true_q(0.02), mean=(1.0, 0.05), block=100, t_min=T_MIN,
+                          t_max=T_MAX, noise_var=NOISE**2, causal=False)
+    history = collect_history(est)
+    assert est.lookahead == 100
+    est.accumulate(to_device_frames(frames[:100], device))
+    corrected = est.correct(to_device_frames(frames[:100], device)).numpy().reshape(100, 16, 20)
+    a, b = history[-1]
+    np.testing.assert_allclose(corrected[0], (frames[0] - b[0]) / a[0], rtol=1e-5, atol=1e-6)
+    state = est.state_dict()
+    assert {"p_aa", "p_ab", "p_bb"} <= set(state)
+    other = KalmanEstimator(1, 16, 20, device, phi=PHI, q=true_q(0.02), mean=(1.0, 0.05), block=100, t_min=T_MIN,
+                            t_max=T_MAX, noise_var=NOISE**2, causal=False)
+    other.load_state_dict(state)
+    for e in (est, other):
+        e.accumulate(to_device_frames(frames[100:], device))
+    np.testing.assert_array_equal(est.detector_gain.numpy(), other.detector_gain.numpy())
+    np.testing.assert_array_equal(est.p_ab.numpy(), other.p_ab.numpy())
+
+
+def test_diagonal_model_and_bad_models():
+    phi, q = diagonal_model(np.array([[0.04, 0.01], [0.01, 0.09]]), 0.9, 0.5)
+    np.testing.assert_allclose(phi, np.diag([0.9, 0.5]))
+    np.testing.assert_allclose(q, np.diag([0.19 * 0.04, 0.75 * 0.09]))
+    np.testing.assert_allclose(stationary_model_covariance(phi, q), np.diag([0.04, 0.09]))
+    with pytest.raises(InputError, match="spectral radius"):
+        KalmanEstimator(1, 4, 4, "cpu", phi=((1.0, 0.0), (0.0, 0.5)), q=(1e-4, 0, 1e-4))
+    with pytest.raises(InputError, match="positive semi-definite"):
+        KalmanEstimator(1, 4, 4, "cpu", q=(1e-4, 1e-3, 1e-4))
+    with pytest.raises(InputError, match="mean gain"):
+        KalmanEstimator(1, 4, 4, "cpu", mean=(0.0, 0.0))
