@@ -144,3 +144,70 @@ class KalmanEstimator(StatisticalEstimator):
         """P per pixel, float64 (B*H*W, 2, 2)."""
         a, c, b = (v.numpy().astype(np.float64) for v in (self.p_aa, self.p_ab, self.p_bb))
         return np.stack([np.stack([a, c], -1), np.stack([c, b], -1)], -2)
+
+
+def fit_self_model(chunks, batch, height, width, device=None, *, block=64, t_min=None, t_max=None, noise_var=0.0,
+                   kind="generalized", estimator="eiv") -> dict:
+    """The first pass of ``--model-from self``: the statistical estimator over
+    the sequence, the model fitted to its history (nuc_warp/model.py, default
+    the errors-in-variables estimator) and turned into the filter's model.
+
+    Args:
+        chunks: iterable of frame chunks, float32 normalised (n, B, H, W) or
+            flat (n*B*H*W,) on the host or the device.
+        kind: ``generalized`` (Phi and Q = Sigma - Phi Sigma Phi') or
+            ``diagonal`` (Torres & Hayat: Phi = diag(alpha, beta),
+            Q = diag((1 - alpha^2) s_a^2, (1 - beta^2) s_b^2)).
+        estimator: the correlation estimator (``eiv``, ``centered``).
+
+    Returns:
+        {"phi", "q", "mean" (NumPy float64), "t_min", "t_max" (the range the
+        pass used, estimated when not given), "blocks", "kind", "estimator",
+        "q_clipped": True where Q's negative eigenvalue was set to 0}.
+
+    Sigma is the array-average of the pixels' centred R(0) (the estimation
+    noise removed for eiv); a generalized Q that is not positive
+    semi-definite has its negative eigenvalue set to 0.
+    """
+    from .estimator import to_device_frames
+    from .model import CorrelationAccumulator, StatisticalNoise, fit_model
+
+    if kind not in MODELS:
+        raise InputError(f"--kalman-model must be one of {', '.join(MODELS)}, got '{kind}'")
+    est = StatisticalEstimator(batch, height, width, device, block=block, t_min=t_min, t_max=t_max,
+                               noise_var=noise_var)
+    acc = CorrelationAccumulator(est.num_pixels, est.device)
+    noise = StatisticalNoise(est)
+    est.observers += [acc.observer, noise.observer]
+    for chunk in chunks:
+        frames = chunk if isinstance(chunk, wp.array) else to_device_frames(np.asarray(chunk, np.float32), est.device)
+        est.process(frames)
+    est.finish()
+    if acc.count < 3:
+        raise InputError(f"--model-from self needs at least 3 blocks of the statistical estimator to fit the model, "
+                         f"got {acc.count} (use a smaller --block or give --phi/--q/--mean)")
+    fit = fit_model(acc, estimator, noise=noise if estimator == "eiv" else None)
+    r0, _, _, _ = acc.correlations(estimator if estimator == "eiv" else "centered", "population")
+    if estimator == "eiv":
+        r0 = r0 - noise.mean()
+    finite = np.isfinite(r0).all(axis=(1, 2))
+    sigma = r0[finite].mean(axis=0)
+    sigma = 0.5 * (sigma + sigma.T)
+    phi = np.asarray(fit["array"]["phi"], dtype=np.float64)
+    clipped = False
+    if kind == "generalized":
+        q = sigma - phi @ sigma @ phi.T
+        w, v = np.linalg.eigh(0.5 * (q + q.T))
+        clipped = bool(w.min() < 0)
+        q = (v * np.clip(w, 0.0, None)) @ v.T
+    else:
+        alpha, beta = (float(x) for x in np.asarray(fit["array"]["diagonal"]))
+        phi, q = diagonal_model(sigma, alpha, beta)
+        if not (abs(alpha) < 1 and abs(beta) < 1):
+            raise InputError(f"the diagonal model fitted to the statistical history is not stable "
+                             f"(alpha {alpha:.4g}, beta {beta:.4g}): give --phi/--q/--mean")
+    if np.abs(np.linalg.eigvals(phi)).max() >= 1.0:
+        raise InputError(f"the model fitted to the statistical history is not stable (phi {phi.tolist()}): "
+                         f"give --phi/--q/--mean")
+    return {"phi": phi, "q": q, "mean": np.asarray(fit["centre"], dtype=np.float64), "t_min": est.t_min,
+            "t_max": est.t_max, "blocks": acc.count, "kind": kind, "estimator": estimator, "q_clipped": clipped}

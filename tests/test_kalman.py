@@ -123,3 +123,28 @@ def test_diagonal_model_and_bad_models():
         KalmanEstimator(1, 4, 4, "cpu", q=(1e-4, 1e-3, 1e-4))
     with pytest.raises(InputError, match="mean gain"):
         KalmanEstimator(1, 4, 4, "cpu", mean=(0.0, 0.0))
+
+
+def test_slow_drift_generalized_beats_diagonal_beats_statistical():
+    # the slow drift (driving std 0.02, Phi [[0.9, -0.3], [0.1, 0.8]], L = 100), models fitted
+    # to the statistical history with eiv (bench/kalman_eval.py: 0.0455, 0.0278, 0.0255; true model 0.0255)
+    from nuc_warp.kalman import fit_self_model
+
+    sim, frames = drift_sequence(height=32, width=40, seed=0)
+    common = dict(block=100, t_min=T_MIN, t_max=T_MAX, noise_var=NOISE**2)
+    truth = sim.gain[5:].reshape(25, -1)
+    rmse = {}
+    for name in ("statistical", "diagonal", "generalized"):
+        if name == "statistical":
+            est = StatisticalEstimator(1, 32, 40, "cpu", **common)
+        else:
+            fit = fit_self_model([frames], 1, 32, 40, "cpu", kind=name, **common)
+            assert fit["blocks"] == 30 and fit["estimator"] == "eiv"
+            est = KalmanEstimator(1, 32, 40, "cpu", phi=fit["phi"], q=fit["q"], mean=fit["mean"], **common)
+            if name == "generalized":
+                np.testing.assert_allclose(fit["phi"], PHI, atol=0.03)
+        history = collect_history(est)
+        est.process(to_device_frames(frames, "cpu"))
+        a = np.array([h[0].ravel() for h in history])[5:]
+        rmse[name] = float(np.sqrt(((a - truth) ** 2).mean()))
+    assert rmse["generalized"] < 0.97 * rmse["diagonal"] < 0.97 * 0.7 * rmse["statistical"], rmse
