@@ -114,10 +114,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help=".npy, raw, multi-page TIFF, image glob/printf pattern or directory; sequences of the "
                         "same shape run as one batch")
     c.add_argument("-o", "--output", default="nuc_warp_out", help="output folder (default: nuc_warp_out)")
-    c.add_argument("--method", default="lms", choices=["lms", "rls", "statistical"],
+    c.add_argument("--method", default="lms", choices=["lms", "rls", "statistical", "kalman"],
                    help="estimator (default: lms)")
     c.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
     _add_estimator_options(c, block_default=64)
+    kf = c.add_argument_group("kalman (also reads the statistical options but --smoothing)")
+    kf.add_argument("--model-from", default="self", metavar="self",
+                    help="self (default): a first pass of the statistical estimator fits the model (eiv)")
+    kf.add_argument("--kalman-model", choices=["generalized", "diagonal"], default="generalized",
+                    help="the fitted model: full Phi, or Phi = diag(alpha, beta) (default generalized)")
+    kf.add_argument("--phi", nargs=4, type=float, metavar=("A", "R", "D", "B"),
+                    help="the model directly: Phi = [[A, R], [D, B]] per block (with --q and --mean)")
+    kf.add_argument("--q", nargs=3, type=float, metavar=("QAA", "QAB", "QBB"), help="driving covariance Q")
+    kf.add_argument("--mean", nargs=2, type=float, metavar=("MA", "MB"), help="mean of (a, b), normalised units")
     c.add_argument("--chunk", type=int, default=32, help="frames per chunk (default 32)")
     pixels = c.add_mutually_exclusive_group()
     pixels.add_argument("--float", dest="pixel_type", action="store_const", const="float", default=None,
@@ -224,6 +233,10 @@ def method_parameters(args, full_scale: float | None = None, method: str | None 
         noise_var = temporal_noise_variance(flat)
         print(f"read-noise variance from {args.noise_var_from}: {noise_var:.4g} (normalised units^2)",
               file=sys.stderr)
+    if method == "kalman":
+        return {"block": args.block, "t_min": args.tmin, "t_max": args.tmax, "noise_var": noise_var,
+                "causal": not args.noncausal, "model_from": args.model_from, "kalman_model": args.kalman_model,
+                "phi": args.phi, "q": args.q, "mean": args.mean}
     return {"block": args.block, "t_min": args.tmin, "t_max": args.tmax, "noise_var": noise_var,
             "smoothing": args.smoothing, "causal": not args.noncausal}
 
@@ -246,10 +259,12 @@ _METHOD_OPTIONS = {
     "adaptive_scale": ("--adaptive-scale", ("lms",)), "gate": ("--gate", ("lms",)),
     "forgetting": ("--forgetting", ("rls",)), "delta": ("--delta", ("rls",)), "filter": ("--filter", ("rls",)),
     "sigma": ("--sigma", ("rls",)), "prior": ("--prior", ("rls",)),
-    "block": ("--block", ("statistical",)), "tmin": ("--tmin", ("statistical",)),
-    "tmax": ("--tmax", ("statistical",)), "noise_var": ("--noise-var", ("statistical",)),
-    "noise_var_from": ("--noise-var-from", ("statistical",)), "smoothing": ("--smoothing", ("statistical",)),
-    "noncausal": ("--noncausal", ("statistical",)),
+    "block": ("--block", ("statistical", "kalman")), "tmin": ("--tmin", ("statistical", "kalman")),
+    "tmax": ("--tmax", ("statistical", "kalman")), "noise_var": ("--noise-var", ("statistical", "kalman")),
+    "noise_var_from": ("--noise-var-from", ("statistical", "kalman")), "smoothing": ("--smoothing", ("statistical",)),
+    "noncausal": ("--noncausal", ("statistical", "kalman")),
+    "model_from": ("--model-from", ("kalman",)), "kalman_model": ("--kalman-model", ("kalman",)),
+    "phi": ("--phi", ("kalman",)), "q": ("--q", ("kalman",)), "mean": ("--mean", ("kalman",)),
 }
 
 

@@ -26,12 +26,14 @@ from . import manifest as run_manifest
 from .errors import InputError
 from .exr import HALF_MAX, PIXEL_TYPES, FrameWriter, check_compression, check_targets, remove_stale_partials, write_exr
 from .io import check_utf8_path
+from .kalman import KalmanEstimator, resolve_parameters as kalman_parameters
 from .lms import LMSEstimator
 from .pipeline import run_chunks
 from .rls import RLSEstimator
 from .statistical import StatisticalEstimator
 
-ESTIMATORS = {"lms": LMSEstimator, "rls": RLSEstimator, "statistical": StatisticalEstimator}
+ESTIMATORS = {"lms": LMSEstimator, "rls": RLSEstimator, "statistical": StatisticalEstimator,
+              "kalman": KalmanEstimator}
 UNITS = ("counts", "normalized")
 _DEVICE_NAME = re.compile(r"cpu|cuda(?::(\d+))?")
 
@@ -360,9 +362,12 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     for k, r in enumerate(readers):
         groups.setdefault(r.shape, []).append(k)
     # estimators are built (and their parameters checked) before any write
-    estimators = {shape: make_estimator(method, len(members), shape[1], shape[2], device, **method_params)
+    # (the Kalman filter's model: given, or fitted by a first pass over the group)
+    estimators = {shape: make_estimator(method, len(members), shape[1], shape[2], device,
+                                        **(kalman_parameters(method_params, [readers[k] for k in members], device,
+                                                             chunk_frames) if method == "kalman" else method_params))
                   for shape, members in groups.items()}
-    if method == "statistical":
+    if method in ("statistical", "kalman"):
         _warn_short_sequences(readers, next(iter(estimators.values())))
     for folder in folders:
         probe_output_folder(folder)

@@ -84,6 +84,7 @@ class KalmanEstimator(StatisticalEstimator):
             qbb) the driving covariance; mean: m = (m_a, m_b), array-wide.
         p0: (2, 2) covariance of the initial state X = m (default: the
             model's stationary covariance Sigma = Phi Sigma Phi' + Q).
+        model_source: where the model came from (for the run's metadata).
 
     Before the first block the correction uses the prior m. Invalid pixels
     of a block (variance not above s_v^2) keep the prediction and are
@@ -100,10 +101,11 @@ class KalmanEstimator(StatisticalEstimator):
     def __init__(self, batch, height, width, device=None, *, phi=((0.9, 0.0), (0.0, 0.9)),
                  q=((1e-4, 0.0), (0.0, 1e-4)), mean=(1.0, 0.0), p0=None, block: int = 64,
                  t_min: float | None = None, t_max: float | None = None, noise_var: float = 0.0,
-                 causal: bool = True, min_gain: float = 1e-3):
+                 causal: bool = True, min_gain: float = 1e-3, model_source: str = "given"):
         super().__init__(batch, height, width, device, block=block, t_min=t_min, t_max=t_max, noise_var=noise_var,
                          smoothing=0.0, causal=causal, min_gain=min_gain)
         self.phi, self.q, self.mean_x = check_model(phi, q, mean)
+        self.model_source = str(model_source)
         if p0 is None:
             p0 = stationary_model_covariance(self.phi, self.q)
         p0 = np.asarray(p0, dtype=np.float64).reshape(2, 2)
@@ -121,7 +123,7 @@ class KalmanEstimator(StatisticalEstimator):
     def parameters(self) -> dict:
         return {"block": self.block, "t_min": self.t_min, "t_max": self.t_max, "noise_var": self.noise_var,
                 "causal": self.causal, "phi": self.phi.tolist(), "q": self.q.tolist(),
-                "mean": self.mean_x.tolist()}
+                "mean": self.mean_x.tolist(), "model": self.model_source}
 
     def _finish_block(self):
         n = float(self.in_block)
@@ -211,3 +213,41 @@ def fit_self_model(chunks, batch, height, width, device=None, *, block=64, t_min
                          f"give --phi/--q/--mean")
     return {"phi": phi, "q": q, "mean": np.asarray(fit["centre"], dtype=np.float64), "t_min": est.t_min,
             "t_max": est.t_max, "blocks": acc.count, "kind": kind, "estimator": estimator, "q_clipped": clipped}
+
+
+def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 32) -> dict:
+    """The KalmanEstimator keywords from the CLI's parameters: ``phi``, ``q``,
+    ``mean`` given (all three), or ``model_from="self"``: the first pass
+    (``fit_self_model``) over the readers (one batch of the same shape) with
+    ``kalman_model`` generalized or diagonal; its irradiance range is kept
+    for the filter."""
+    import logging
+
+    params = dict(params)
+    model_from = params.pop("model_from", "self") or "self"
+    kind = params.pop("kalman_model", "generalized") or "generalized"
+    phi, q, mean = params.pop("phi", None), params.pop("q", None), params.pop("mean", None)
+    given = [v is not None for v in (phi, q, mean)]
+    if any(given):
+        if not all(given):
+            raise InputError("--phi, --q and --mean give the Kalman model together: give all three, or none "
+                             "(--model-from self fits it)")
+        return {**params, "phi": phi, "q": q, "mean": mean, "model_source": "given"}
+    if model_from != "self":
+        raise InputError(f"--model-from takes 'self' (fit on the input), got '{model_from}'")
+    if kind not in MODELS:
+        raise InputError(f"--kalman-model must be one of {', '.join(MODELS)}, got '{kind}'")
+    _, height, width = readers[0].shape
+
+    def chunks():
+        for parts in zip(*(r.chunks(chunk_frames) for r in readers)):
+            yield np.stack([h for _, h in parts], axis=1)
+
+    fit = fit_self_model(chunks(), len(readers), height, width, device, block=params.get("block", 64),
+                         t_min=params.get("t_min"), t_max=params.get("t_max"),
+                         noise_var=params.get("noise_var", 0.0), kind=kind)
+    logging.getLogger(__name__).info("kalman model (%s, eiv fit of %d statistical blocks): phi %s, q %s, mean %s",
+                                     kind, fit["blocks"], fit["phi"].tolist(), fit["q"].tolist(),
+                                     fit["mean"].tolist())
+    return {**params, "phi": fit["phi"], "q": fit["q"], "mean": fit["mean"], "t_min": fit["t_min"],
+            "t_max": fit["t_max"], "model_source": f"self ({kind}, eiv)"}

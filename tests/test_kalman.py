@@ -148,3 +148,55 @@ def test_slow_drift_generalized_beats_diagonal_beats_statistical():
         a = np.array([h[0].ravel() for h in history])[5:]
         rmse[name] = float(np.sqrt(((a - truth) ** 2).mean()))
     assert rmse["generalized"] < 0.97 * rmse["diagonal"] < 0.97 * 0.7 * rmse["statistical"], rmse
+
+
+def test_cli_kalman_model_from_self_end_to_end(tmp_path, capsys):
+    import json
+
+    from nuc_warp.cli import main
+    from nuc_warp.exr import read_exr
+    from nuc_warp.kalman import fit_self_model
+
+    sim = simulate_sequence(600, 16, 20, block_length=50, phi=PHI, drive_std=(0.02, 0.02), mean=(1.0, 0.05),
+                            scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE, bits=14, seed=3)
+    np.save(tmp_path / "sim.npy", sim.frames)
+    out = tmp_path / "out"
+    argv = ["correct", str(tmp_path / "sim.npy"), "--bits", "14", "-o", str(out), "--quiet", "--device", "cpu",
+            "--method", "kalman", "--block", "50", "--tmin", "0.2", "--tmax", "0.7", "--noise-var", str(NOISE**2),
+            "--units", "normalized", "--float"]
+    assert main(argv) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["method"] == "kalman" and run["status"] == "complete"
+    assert run["parameters"]["model"] == "self (generalized, eiv)"
+    maps, attrs = read_exr(str(out / "parameters.exr"))
+    assert sorted(attrs["channelnames"]) == ["gain", "invalid", "offset"]
+    gain = maps[:, :, attrs["channelnames"].index("gain")]
+    # the same as the library's two passes
+    frames = sim.frames.astype(np.float32) / np.float32(sim.full_scale)
+    common = dict(block=50, t_min=T_MIN, t_max=T_MAX, noise_var=NOISE**2)
+    fit = fit_self_model([frames], 1, 16, 20, "cpu", **common)
+    # (the reader normalises in float64: the moments differ in the last float32 bits)
+    np.testing.assert_allclose(run["parameters"]["phi"], fit["phi"], rtol=0, atol=1e-5)
+    est = KalmanEstimator(1, 16, 20, "cpu", phi=fit["phi"], q=fit["q"], mean=fit["mean"], **common)
+    est.process(to_device_frames(frames, "cpu"))
+    np.testing.assert_allclose(gain, est.parameter_maps()[0][0], rtol=0, atol=1e-5)
+    assert np.sqrt(((gain - sim.gain[-1]) ** 2).mean()) < 0.05
+    corrected, _ = read_exr(str(out / "frame_000599.exr"))
+    assert corrected.shape[:2] == (16, 20) and np.isfinite(corrected).all()
+    # a diagonal model given directly runs too, and the options are checked
+    assert main(argv + ["--phi", "0.9", "0", "0", "0.8", "--q", "1e-4", "0", "1e-4", "--mean", "1", "0.05",
+                        "--overwrite"]) == 0
+    assert json.loads((out / "run.json").read_text())["parameters"]["phi"] == [[0.9, 0.0], [0.0, 0.8]]
+    for bad, message in ((["--phi", "0.9", "0", "0", "0.8"], "give all three"),
+                         (["--smoothing", "0.5"], "--smoothing applies to --method statistical only"),
+                         (["--model-from", "x.json"], "--model-from takes 'self'")):
+        assert main(argv + ["--overwrite"] + bad) == 2
+        assert message in capsys.readouterr().err
+
+
+def test_cli_kalman_option_needs_the_method():
+    from nuc_warp.cli import build_parser, check_method_options
+
+    args = build_parser().parse_args(["correct", "x.npy", "--method", "statistical", "--kalman-model", "diagonal"])
+    with pytest.raises(InputError, match="--kalman-model applies to --method kalman only"):
+        check_method_options(args)

@@ -27,6 +27,9 @@ METHODS = {
     "rls": ("rls", {}, []),
     "statistical": ("statistical", {"block": 16}, ["--block", "16"]),
     "noncausal": ("statistical", {"block": 16, "causal": False}, ["--block", "16", "--noncausal"]),
+    "kalman": ("kalman", {"block": 16, "phi": [0.9, -0.3, 0.1, 0.8], "q": [1e-4, 0.0, 1e-4], "mean": [1.0, 0.0]},
+               ["--block", "16", "--phi", "0.9", "-0.3", "0.1", "0.8", "--q", "1e-4", "0", "1e-4", "--mean", "1", "0"]),
+    "kalman-self": ("kalman", {"block": 12, "model_from": "self"}, ["--block", "12"]),
 }
 
 
@@ -140,7 +143,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
     assert not os.path.exists(out / checkpoint_name(0))
 
 
-@pytest.mark.parametrize("case", ["lms", "rls", "statistical", "noncausal"])
+@pytest.mark.parametrize("case", ["lms", "rls", "statistical", "noncausal", "kalman", "kalman-self"])
 def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, device, case):
     method, params, _ = METHODS[case]
     path = write_sequence(tmp_path / "s.npy", 72, shape=(8, 16))
