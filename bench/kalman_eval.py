@@ -5,6 +5,11 @@ correction, and with the true model; on the project's simulator (uniform
 irradiance, the drift of nuc_warp/simulate.py) with the project's kernels.
 
     python bench/kalman_eval.py [--out bench/results/kalman_eval.json] [--size H W] [--blocks K] [--seeds N]
+    python bench/kalman_eval.py --timing [--device cpu]
+
+``--timing``: the Kalman estimator's ``process`` against the statistical
+one's on the same frames (4 blocks of 64 frames of 512x640 after one warm block; medians of 5),
+and the block-end kernels alone (``finish_block`` vs ``kalman_finish_block``).
 
 Per regime (driving std, L) and method: RMSE over pixels and blocks after the
 burn-in of the filtered (a, b) of each block vs the truth of that block, and
@@ -70,13 +75,65 @@ def evaluate(drive, block, regime="slow", blocks=30, height=32, width=40, seed=0
     return out
 
 
+def timing(device="cpu", height=512, width=640, block=64, blocks=4, repeats=5):
+    import warp as wp
+
+    from nuc_warp.kernels import block_stats, kalman as kalman_kernels
+
+    rng = np.random.default_rng(0)
+    frames = to_device_frames(rng.uniform(0.2, 0.7, (block * blocks, height, width)).astype(np.float32), device)
+    common = dict(block=block, t_min=T_MIN, t_max=T_MAX, noise_var=READ_NOISE**2)
+    out = {}
+    for name in ("statistical", "kalman"):
+        times = []
+        for _ in range(repeats):
+            est = (StatisticalEstimator(1, height, width, device, **common) if name == "statistical" else
+                   KalmanEstimator(1, height, width, device, phi=REGIMES["slow"], q=np.diag([4e-4, 4e-4]),
+                                   mean=MEAN, **common))
+            est.process(frames[:height * width * block])  # warm: compiled, caches
+            wp.synchronize_device(device)
+            t = time.perf_counter()
+            est.process(frames)
+            wp.synchronize_device(device)
+            times.append((time.perf_counter() - t) / (block * blocks))
+        out[name] = {"seconds_per_frame": float(np.median(times)), "frames_per_s": float(1 / np.median(times))}
+        # the block end alone
+        ends = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            if name == "statistical":
+                wp.launch(block_stats.finish_block, est.num_pixels,
+                          inputs=[float(block), T_MIN, T_MAX, READ_NOISE**2, 1e-3, 0.0, est.shift, est.mean, est.m2],
+                          outputs=[est.detector_gain, est.detector_offset, est.gain, est.offset, est.estimated,
+                                   est.invalid], device=device)
+            else:
+                p, q, m = est.phi, est.q, est.mean_x
+                wp.launch(kalman_kernels.kalman_finish_block, est.num_pixels,
+                          inputs=[float(block), T_MIN, T_MAX, READ_NOISE**2, 1e-3, *(float(v) for v in p.ravel()),
+                                  float(q[0, 0]), float(q[0, 1]), float(q[1, 1]), float(m[0]), float(m[1]),
+                                  est.shift, est.mean, est.m2],
+                          outputs=[est.detector_gain, est.detector_offset, est.p_aa, est.p_ab, est.p_bb, est.gain,
+                                   est.offset, est.invalid], device=device)
+            wp.synchronize_device(device)
+            ends.append(time.perf_counter() - t)
+        out[name]["block_end_seconds"] = float(np.median(ends))
+    out["shape"] = [height, width]
+    out["block"] = block
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "kalman_eval.json"))
     ap.add_argument("--size", type=int, nargs=2, default=(32, 40))
     ap.add_argument("--blocks", type=int, default=30)
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--timing", action="store_true", help="time the kalman step against the statistical one")
+    ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
+    if args.timing:
+        print(json.dumps(timing(args.device), indent=1))
+        return
     cases = [("slow", 0.02, 100), ("slow", 0.02, 25), ("slow", 0.02, 400),
              ("fast", 0.08, 25), ("fast", 0.08, 100), ("fast", 0.08, 400)]
     results = []

@@ -31,7 +31,7 @@ def test_quick_start_corrects_the_bundled_sample(tmp_path):
     (["correct", "in.npy", "--lr", "0.6", "--neighbourhood", "cross", "-o", "o"], "LMS step must be in (0, 0.5)"),
     (["correct", "in.npy", "--gate", "-1", "-o", "o"], "gate must be >= 0"),
     (["correct", "in.npy", "--adaptive", "--adaptive-scale", "0", "-o", "o"], "--adaptive-scale must be a positive"),
-    (["correct", "in.npy", "--method", "kalman", "-o", "o"], "invalid choice"),
+    (["correct", "in.npy", "--method", "ekf", "-o", "o"], "invalid choice"),
     (["correct", "in.npy", "--window", "x", "-o", "o"], "invalid int"),
     (["correct", "in.avi", "-o", "o"], "unknown format"),
     (["correct", "in.npy", "--method", "statistical", "--tmin", "0.5", "-o", "o"], "both --tmin and --tmax"),

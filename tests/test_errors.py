@@ -271,7 +271,7 @@ def test_signal_stops_the_run_cleanly(tmp_path, sig, status, word):
 @pytest.mark.parametrize("args,message", [
     (["--method", "rls", "--lr", "0.1"], "--lr applies to --method lms only, not to --method rls"),
     (["--method", "rls", "--gate", "20"], "--gate applies to --method lms only"),
-    (["--method", "lms", "--block", "20"], "--block applies to --method statistical only, not to --method lms"),
+    (["--method", "lms", "--block", "20"], "--block applies to --method statistical or kalman only, not to --method lms"),
     (["--method", "lms", "--forgetting", "0.99"], "--forgetting applies to --method rls only"),
     (["--method", "statistical", "--window", "5"], "--window applies to --method lms or rls only"),
     (["--method", "statistical", "--constraint", "none"], "--constraint applies to --method lms or rls only"),
