@@ -119,8 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
     _add_estimator_options(c, block_default=64)
     kf = c.add_argument_group("kalman (also reads the statistical options but --smoothing)")
-    kf.add_argument("--model-from", default="self", metavar="self",
-                    help="self (default): a first pass of the statistical estimator fits the model (eiv)")
+    kf.add_argument("--model-from", default="self", metavar="self|REPORT.json",
+                    help="self (default): a first pass of the statistical estimator fits the model (eiv); or the "
+                         "report.json of nuc-warp model")
+    kf.add_argument("--model-method", help="with --model-from REPORT.json: whose fit [statistical]")
     kf.add_argument("--kalman-model", choices=["generalized", "diagonal"], default="generalized",
                     help="the fitted model: full Phi, or Phi = diag(alpha, beta) (default generalized)")
     kf.add_argument("--phi", nargs=4, type=float, metavar=("A", "R", "D", "B"),
@@ -236,7 +238,7 @@ def method_parameters(args, full_scale: float | None = None, method: str | None 
     if method == "kalman":
         return {"block": args.block, "t_min": args.tmin, "t_max": args.tmax, "noise_var": noise_var,
                 "causal": not args.noncausal, "model_from": args.model_from, "kalman_model": args.kalman_model,
-                "phi": args.phi, "q": args.q, "mean": args.mean}
+                "model_method": args.model_method, "phi": args.phi, "q": args.q, "mean": args.mean}
     return {"block": args.block, "t_min": args.tmin, "t_max": args.tmax, "noise_var": noise_var,
             "smoothing": args.smoothing, "causal": not args.noncausal}
 
@@ -264,6 +266,7 @@ _METHOD_OPTIONS = {
     "noise_var_from": ("--noise-var-from", ("statistical", "kalman")), "smoothing": ("--smoothing", ("statistical",)),
     "noncausal": ("--noncausal", ("statistical", "kalman")),
     "model_from": ("--model-from", ("kalman",)), "kalman_model": ("--kalman-model", ("kalman",)),
+    "model_method": ("--model-method", ("kalman",)),
     "phi": ("--phi", ("kalman",)), "q": ("--q", ("kalman",)), "mean": ("--mean", ("kalman",)),
 }
 

@@ -217,7 +217,8 @@ def fit_self_model(chunks, batch, height, width, device=None, *, block=64, t_min
 
 def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 32) -> dict:
     """The KalmanEstimator keywords from the CLI's parameters: ``phi``, ``q``,
-    ``mean`` given (all three), or ``model_from="self"``: the first pass
+    ``mean`` given (all three), ``model_from`` a ``nuc-warp model`` report.json
+    (``model_from_report``), or ``model_from="self"``: the first pass
     (``fit_self_model``) over the readers (one batch of the same shape) with
     ``kalman_model`` generalized or diagonal; its irradiance range is kept
     for the filter."""
@@ -232,9 +233,12 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
         if not all(given):
             raise InputError("--phi, --q and --mean give the Kalman model together: give all three, or none "
                              "(--model-from self fits it)")
+        params.pop("model_method", None)
         return {**params, "phi": phi, "q": q, "mean": mean, "model_source": "given"}
     if model_from != "self":
-        raise InputError(f"--model-from takes 'self' (fit on the input), got '{model_from}'")
+        method = params.pop("model_method", None)
+        return {**params, **model_from_report(model_from, kind, method, params)}
+    params.pop("model_method", None)
     if kind not in MODELS:
         raise InputError(f"--kalman-model must be one of {', '.join(MODELS)}, got '{kind}'")
     _, height, width = readers[0].shape
@@ -251,3 +255,48 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
                                      fit["mean"].tolist())
     return {**params, "phi": fit["phi"], "q": fit["q"], "mean": fit["mean"], "t_min": fit["t_min"],
             "t_max": fit["t_max"], "model_source": f"self ({kind}, eiv)"}
+
+
+def model_from_report(path: str, kind: str = "generalized", method: str | None = None, params: dict | None = None):
+    """Phi, Q, m from a ``nuc-warp model`` report.json: the array-level fit of
+    ``method`` (default: statistical when the report has it, else its only
+    method). ``generalized`` takes its Phi and Q; ``diagonal`` its (alpha,
+    beta) and the stationary variances of the generalized fit. The report's a
+    and b are defined by its irradiance range: a run without --tmin/--tmax
+    takes it; one with a different range is an error."""
+    import json
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            report = json.load(f)
+        methods = report["methods"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"--model-from takes 'self' or a nuc-warp model report.json; {path}: {exc}") from None
+    if method is None:
+        method = "statistical" if "statistical" in methods else (next(iter(methods)) if len(methods) == 1 else None)
+        if method is None:
+            raise InputError(f"{path} has the fits of {', '.join(methods)}: name one with --model-method")
+    if method not in methods:
+        raise InputError(f"{path} has no fit of '{method}' (it has {', '.join(methods)})")
+    fit = methods[method]
+    centre = fit.get("centre")
+    if centre is None or any(v is None for v in centre) or fit.get("estimator") == "raw":
+        raise InputError(f"{path}: the {method} fit has no population mean (estimator {fit.get('estimator')}, "
+                         f"centre per pixel or none): refit with --estimator eiv or centered --centre population")
+    phi = np.asarray(fit["phi"], dtype=np.float64)
+    q = np.asarray(fit["q"], dtype=np.float64)
+    diagonal = fit["diagonal"]
+    phi, q = model_from_fit({"phi": phi, "q": q, "diagonal": (diagonal["alpha"], diagonal["beta"])}, kind)
+    w, v = np.linalg.eigh(0.5 * (q + q.T))
+    q = (v * np.clip(w, 0.0, None)) @ v.T
+    out = {"phi": phi, "q": q, "mean": np.asarray(centre, dtype=np.float64),
+           "model_source": f"{path} ({method}, {kind})"}
+    rng = fit.get("irradiance_range")
+    params = params or {}
+    if rng is not None:
+        if params.get("t_min") is None:
+            out["t_min"], out["t_max"] = float(rng[0]), float(rng[1])
+        elif not np.allclose([params["t_min"], params["t_max"]], rng, rtol=1e-6):
+            raise InputError(f"{path}: its model is in units of the irradiance range {rng[0]:g}..{rng[1]:g}, the run "
+                             f"gives {params['t_min']:g}..{params['t_max']:g}: drop --tmin/--tmax or give the same")
+    return out

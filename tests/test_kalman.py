@@ -187,7 +187,23 @@ def test_cli_kalman_model_from_self_end_to_end(tmp_path, capsys):
     assert main(argv + ["--phi", "0.9", "0", "0", "0.8", "--q", "1e-4", "0", "1e-4", "--mean", "1", "0.05",
                         "--overwrite"]) == 0
     assert json.loads((out / "run.json").read_text())["parameters"]["phi"] == [[0.9, 0.0], [0.0, 0.8]]
+    # the model of a nuc-warp model report: the same fit as the first pass
+    assert main(["model", str(tmp_path / "sim.npy"), "--bits", "14", "-o", str(tmp_path / "rep"), "--quiet",
+                 "--device", "cpu", "--methods", "statistical", "--block", "50", "--tmin", "0.2", "--tmax", "0.7",
+                 "--noise-var", str(NOISE**2), "--estimator", "eiv"]) == 0
+    report = str(tmp_path / "rep" / "report.json")
+    assert main(argv[:9] + ["--method", "kalman", "--block", "50", "--noise-var", str(NOISE**2), "--model-from",
+                            report, "--overwrite"]) == 0
+    params = json.loads((out / "run.json").read_text())["parameters"]
+    assert params["model"] == f"{report} (statistical, generalized)" and params["t_min"] == T_MIN
+    np.testing.assert_allclose(params["phi"], fit["phi"], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(params["q"], fit["q"], rtol=0, atol=1e-6)
+    assert main(argv + ["--model-from", report, "--kalman-model", "diagonal", "--overwrite"]) == 0
+    params = json.loads((out / "run.json").read_text())["parameters"]
+    assert params["phi"][0][1] == params["phi"][1][0] == 0.0
     for bad, message in ((["--phi", "0.9", "0", "0", "0.8"], "give all three"),
+                         (["--model-from", report, "--tmax", "0.8"], "irradiance range 0.2..0.7"),
+                         (["--model-from", report, "--model-method", "lms"], "has no fit of 'lms'"),
                          (["--smoothing", "0.5"], "--smoothing applies to --method statistical only"),
                          (["--model-from", "x.json"], "--model-from takes 'self'")):
         assert main(argv + ["--overwrite"] + bad) == 2
