@@ -9,7 +9,7 @@ irradiance, the drift of nuc_warp/simulate.py) with the project's kernels.
 
 ``--timing``: the Kalman estimator's ``process`` against the statistical
 one's on the same frames (4 blocks of 64 frames of 512x640 after one warm block; medians of 5),
-and the block-end kernels alone (``finish_block`` vs ``kalman_finish_block``).
+and the block-end kernels alone (``finish_block`` vs ``update_kalman_block``).
 
 Per regime (driving std, L) and method: RMSE over pixels and blocks after the
 burn-in of the filtered (a, b) of each block vs the truth of that block, and
@@ -108,7 +108,7 @@ def timing(device="cpu", height=512, width=640, block=64, blocks=4, repeats=5):
                                    est.invalid], device=device)
             else:
                 p, q, m = est.phi, est.q, est.mean_x
-                wp.launch(kalman_kernels.kalman_finish_block, est.num_pixels,
+                wp.launch(kalman_kernels.update_kalman_block, est.num_pixels,
                           inputs=[float(block), T_MIN, T_MAX, READ_NOISE**2, 1e-3, *(float(v) for v in p.ravel()),
                                   float(q[0, 0]), float(q[0, 1]), float(q[1, 1]), float(m[0]), float(m[1]),
                                   est.shift, est.mean, est.m2],

@@ -28,7 +28,7 @@ DET_FLOOR = 1e-6
 
 
 @wp.kernel
-def kalman_finish_block(
+def update_kalman_block(
     count: float,
     t_min: float,
     t_max: float,

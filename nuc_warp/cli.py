@@ -103,6 +103,21 @@ def _add_estimator_options(p, block_default: int):
                     help="correct each block with its own estimate (reads the input twice)")
 
 
+def _add_kalman_options(p):
+    """The Kalman filter's model options, for ``correct`` and ``model``."""
+    kf = p.add_argument_group("kalman (also reads the statistical options but --smoothing)")
+    kf.add_argument("--model-from", default="self", metavar="self|REPORT.json",
+                    help="self (default): a first pass of the statistical estimator fits the model (eiv); or the "
+                         "report.json of nuc-warp model")
+    kf.add_argument("--model-method", help="with --model-from REPORT.json: whose fit [statistical]")
+    kf.add_argument("--kalman-model", choices=["generalized", "diagonal"], default="generalized",
+                    help="the fitted model: full Phi, or Phi = diag(alpha, beta) (default generalized)")
+    kf.add_argument("--phi", nargs=4, type=float, metavar=("A", "R", "D", "B"),
+                    help="the model directly: Phi = [[A, R], [D, B]] per block (with --q and --mean)")
+    kf.add_argument("--q", nargs=3, type=float, metavar=("QAA", "QAB", "QBB"), help="driving covariance Q")
+    kf.add_argument("--mean", nargs=2, type=float, metavar=("MA", "MB"), help="mean of (a, b), normalised units")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nuc-warp", description="Scene-based nonuniformity correction of IR sequences with Warp.")
     parser.add_argument("--version", action="version", version=f"nuc-warp {__version__}")
@@ -118,17 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimator (default: lms)")
     c.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
     _add_estimator_options(c, block_default=64)
-    kf = c.add_argument_group("kalman (also reads the statistical options but --smoothing)")
-    kf.add_argument("--model-from", default="self", metavar="self|REPORT.json",
-                    help="self (default): a first pass of the statistical estimator fits the model (eiv); or the "
-                         "report.json of nuc-warp model")
-    kf.add_argument("--model-method", help="with --model-from REPORT.json: whose fit [statistical]")
-    kf.add_argument("--kalman-model", choices=["generalized", "diagonal"], default="generalized",
-                    help="the fitted model: full Phi, or Phi = diag(alpha, beta) (default generalized)")
-    kf.add_argument("--phi", nargs=4, type=float, metavar=("A", "R", "D", "B"),
-                    help="the model directly: Phi = [[A, R], [D, B]] per block (with --q and --mean)")
-    kf.add_argument("--q", nargs=3, type=float, metavar=("QAA", "QAB", "QBB"), help="driving covariance Q")
-    kf.add_argument("--mean", nargs=2, type=float, metavar=("MA", "MB"), help="mean of (a, b), normalised units")
+    _add_kalman_options(c)
     c.add_argument("--chunk", type=int, default=32, help="frames per chunk (default 32)")
     pixels = c.add_mutually_exclusive_group()
     pixels.add_argument("--float", dest="pixel_type", action="store_const", const="float", default=None,
@@ -159,7 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "maps and PNG figures.")
     m.add_argument("input", nargs="?", metavar="INPUT")
     m.add_argument("-o", "--output", default="nuc_warp_model", help="output folder (default: nuc_warp_model)")
-    m.add_argument("--methods", default="lms,rls,statistical", help="comma-separated (default: all three)")
+    m.add_argument("--methods", default="lms,rls,statistical",
+                   help="comma-separated, of lms, rls, statistical, kalman (default: the first three)")
     m.add_argument("--estimator", choices=["centered", "raw", "eiv"], default="centered",
                    help="correlation estimator (default centered; raw = the paper's eq. 12/13; eiv = centered with "
                         "the estimation noise removed from R(0), statistical method)")
@@ -167,6 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mean removed by the centered estimator (default population)")
     m.add_argument("--sample-every", type=int, default=1, help="LMS/RLS frames per parameter sample (default 1)")
     _add_estimator_options(m, block_default=16)
+    _add_kalman_options(m)
     m.add_argument("--truth", help="a simulate *_truth.npz: use its true scene as T(n) in the MSE (and its full "
                                    "scale for the input)")
     m.add_argument("--device", help="cpu or cuda:N (default: cuda:0 when present, else cpu)")
@@ -340,7 +347,7 @@ def _run_model(args) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     report_targets(args.output, methods, args.overwrite)  # refuse before the run, not after it
     probe_output_folder(args.output)
-    params = {m: method_parameters(args, reader.full_scale, m) for m in methods if m in ("lms", "rls", "statistical")}
+    params = {m: method_parameters(args, reader.full_scale, m) for m in methods if m in ("lms", "rls", "statistical", "kalman")}
     report = run_model(reader, methods=methods, estimator=args.estimator, centre=args.centre, device=args.device,
                        sample_every=args.sample_every, method_params=params, scene=scene, chunk_frames=args.chunk,
                        progress=not args.quiet)

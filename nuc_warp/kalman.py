@@ -130,7 +130,7 @@ class KalmanEstimator(StatisticalEstimator):
         if self.t_min is None:
             self.t_min, self.t_max = self._estimate_range(n)
         phi, q, m = self.phi, self.q, self.mean_x
-        wp.launch(kalman_kernels.kalman_finish_block, self.num_pixels,
+        wp.launch(kalman_kernels.update_kalman_block, self.num_pixels,
                   inputs=[n, self.t_min, self.t_max, self.noise_var, self.min_gain,
                           float(phi[0, 0]), float(phi[0, 1]), float(phi[1, 0]), float(phi[1, 1]),
                           float(q[0, 0]), float(q[0, 1]), float(q[1, 1]), float(m[0]), float(m[1]),

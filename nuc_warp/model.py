@@ -251,7 +251,7 @@ def reconstruct_q(g12: float, noise_var) -> np.ndarray:
     return g @ np.diag(noise_var) @ g.T
 
 
-METHODS = ("lms", "rls", "statistical")
+METHODS = ("lms", "rls", "statistical", "kalman")
 PREDICTORS = ("generalized", "diagonal", "identity")
 
 
@@ -359,9 +359,14 @@ def run_model(reader, *, methods=METHODS, estimator: str = "centered", centre: s
     num_frames, height, width = reader.shape
     reader.validate()
 
+    if "kalman" in methods:  # its model: given, or fitted by a first statistical pass (nuc_warp/kalman.py)
+        from .kalman import resolve_parameters
+
+        method_params["kalman"] = resolve_parameters(method_params["kalman"], [reader], device, chunk_frames)
+
     def build(method):
         params = dict(method_params[method])
-        if method != "statistical":
+        if method not in ("statistical", "kalman"):
             params.setdefault("sample_every", sample_every)
         return make_estimator(method, 1, height, width, device, **params)
 
@@ -402,7 +407,7 @@ def run_model(reader, *, methods=METHODS, estimator: str = "centered", centre: s
                              f"(use more frames, a smaller --sample-every or --block)")
         used[m] = estimator if estimator != "eiv" or m in noises else "centered"
         fits[m] = fit_model(accumulators[m], used[m], centre, noise=noises.get(m))
-    ranges = {m: (est.t_min, est.t_max) for m, est in estimators.items() if m == "statistical"}
+    ranges = {m: (est.t_min, est.t_max) for m, est in estimators.items() if m in ("statistical", "kalman")}
 
     # pass 2: a priori prediction error with the fitted array-level Phi
     estimators = {m: build(m) for m in methods}

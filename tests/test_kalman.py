@@ -216,3 +216,23 @@ def test_cli_kalman_option_needs_the_method():
     args = build_parser().parse_args(["correct", "x.npy", "--method", "statistical", "--kalman-model", "diagonal"])
     with pytest.raises(InputError, match="--kalman-model applies to --method kalman only"):
         check_method_options(args)
+
+
+def test_model_report_of_the_filter(tmp_path):
+    import json
+
+    from nuc_warp.cli import main
+
+    sim = simulate_sequence(600, 16, 20, block_length=50, phi=PHI, drive_std=(0.02, 0.02), mean=(1.0, 0.05),
+                            scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE, bits=14, seed=3)
+    np.save(tmp_path / "sim.npy", sim.frames)
+    assert main(["model", str(tmp_path / "sim.npy"), "--bits", "14", "-o", str(tmp_path / "rep"), "--quiet",
+                 "--device", "cpu", "--methods", "statistical,kalman", "--block", "50", "--tmin", "0.2", "--tmax",
+                 "0.7", "--noise-var", str(NOISE**2), "--estimator", "eiv"]) == 0
+    report = json.loads((tmp_path / "rep" / "report.json").read_text())
+    stat, kal = report["methods"]["statistical"], report["methods"]["kalman"]
+    assert stat["estimator"] == "eiv" and kal["estimator"] == "centered"  # the filtered history is not white noise
+    assert kal["samples"] == stat["samples"] == 12
+    assert kal["parameters"]["model"] == "self (generalized, eiv)"
+    # the filtered history is smoother than the block estimates: its a priori prediction error is smaller
+    assert kal["mse"]["generalized"] < stat["mse"]["generalized"]
