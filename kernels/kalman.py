@@ -142,16 +142,19 @@ def update_kalman_block(
         oaa = v00 * a00 + v01 * a01 + k00 * k00 * r1 + k01 * k01 * r2
         oab = half * ((v00 * a10 + v01 * a11) + (v10 * a00 + v11 * a01)) + k00 * k10 * r1 + k01 * k11 * r2
         obb = v10 * a10 + v11 * a11 + k10 * k10 * r1 + k11 * k11 * r2
+    if not (wp.isfinite(oa) and wp.isfinite(ob) and wp.isfinite(oaa) and wp.isfinite(oab) and wp.isfinite(obb)):
+        oa = xa  # a non-finite update keeps the prediction, as an invalid block does
+        ob = xb
+        oaa = ma
+        oab = mc
+        obb = mb
+        bad = 1
     # keep P symmetric positive definite in float32
     floor = wp.float64(1e-30)
     oaa = wp.max(oaa, floor)
     obb = wp.max(obb, floor)
     lim = wp.sqrt((one - wp.float64(1e-6)) * oaa * obb)
     oab = wp.clamp(oab, -lim, lim)
-    if not (wp.isfinite(oa) and wp.isfinite(ob)):
-        oa = xa
-        ob = xb
-        bad = 1
     detector_gain[i] = wp.float32(oa)
     detector_offset[i] = wp.float32(ob)
     p_aa[i] = wp.float32(oaa)
