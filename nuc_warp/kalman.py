@@ -1,0 +1,302 @@
+"""Kalman-filter NUC with the generalized Gauss-Markov model (issue 11).
+
+The detector parameters X = [a, b] of each pixel follow
+X_k - m = Phi (X_{k-1} - m) + w_k, Cov w_k = Q (one step per block of L
+frames). Each block's moments (the statistical method's kernels) give the
+observation z = [sqrt(s^2 - s_v^2)/s_T, ybar] = H X + r; kernels/kalman.py
+predicts and updates per pixel at the block's end. docs/kalman.md derives it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .errors import InputError
+from .kernels import kalman as kalman_kernels
+from .statistical import StatisticalEstimator
+
+MODELS = ("generalized", "diagonal")
+
+
+def stationary_model_covariance(phi, q) -> np.ndarray:
+    """Sigma with Sigma = Phi Sigma Phi' + Q; InputError unless spectral radius(Phi) < 1."""
+    phi, q = np.asarray(phi, dtype=np.float64), np.asarray(q, dtype=np.float64)
+    if np.abs(np.linalg.eigvals(phi)).max() >= 1.0:
+        raise InputError(f"the Kalman model's phi {phi.tolist()} has a spectral radius >= 1 (not stationary)")
+    sigma = np.linalg.solve(np.eye(4) - np.kron(phi, phi), q.ravel()).reshape(2, 2)
+    return 0.5 * (sigma + sigma.T)
+
+
+def check_model(phi, q, mean) -> tuple:
+    """(phi (2, 2), q (2, 2), mean (2,)) float64, checked: finite, Q symmetric
+    positive semi-definite, m_a > 0."""
+    try:
+        phi = np.asarray(phi, dtype=np.float64).reshape(2, 2)
+        q = np.asarray(q, dtype=np.float64)
+        q = np.array([[q[0], q[1]], [q[1], q[2]]]) if q.shape == (3,) else q.reshape(2, 2)
+        mean = np.asarray(mean, dtype=np.float64).reshape(2)
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"Kalman model: phi is 4 numbers, q 3 (qaa qab qbb), mean 2 ({exc})") from None
+    if not (np.isfinite(phi).all() and np.isfinite(q).all() and np.isfinite(mean).all()):
+        raise InputError("Kalman model: phi, q and mean must be finite")
+    q = 0.5 * (q + q.T)
+    if q[0, 0] < 0 or q[1, 1] < 0 or q[0, 0] * q[1, 1] - q[0, 1] ** 2 < -1e-12 * max(q[0, 0] * q[1, 1], 1e-300):
+        raise InputError(f"Kalman model: q must be positive semi-definite, got {q.tolist()}")
+    if not mean[0] > 0:
+        raise InputError(f"Kalman model: the mean gain must be > 0, got {mean[0]}")
+    return phi, q, mean
+
+
+def diagonal_model(sigma, alpha: float, beta: float) -> tuple:
+    """The uncorrelated model of Torres & Hayat: Phi = diag(alpha, beta),
+    Q = diag((1 - alpha^2) s_a^2, (1 - beta^2) s_b^2) from the variances in sigma."""
+    sigma = np.asarray(sigma, dtype=np.float64)
+    return (np.diag([alpha, beta]),
+            np.diag([(1 - alpha**2) * sigma[0, 0], (1 - beta**2) * sigma[1, 1]]))
+
+
+def model_from_fit(array_fit: dict, kind: str = "generalized") -> tuple:
+    """(phi, q) from an array-level fit of nuc_warp.model.fit_model (its "array"
+    entry, with "phi", "q", "diagonal"): generalized uses Phi and
+    Q = Sigma - Phi Sigma Phi'; diagonal uses (alpha, beta) and the stationary
+    variances of the generalized fit."""
+    if kind not in MODELS:
+        raise InputError(f"--kalman-model must be one of {MODELS}, got '{kind}'")
+    phi = np.asarray(array_fit["phi"], dtype=np.float64)
+    q = np.asarray(array_fit["q"], dtype=np.float64)
+    if kind == "generalized":
+        return phi, q
+    sigma = stationary_model_covariance(phi, q)
+    alpha, beta = (float(v) for v in np.asarray(array_fit["diagonal"]))
+    return diagonal_model(sigma, alpha, beta)
+
+
+class KalmanEstimator(StatisticalEstimator):
+    """The statistical method's block moments filtered by a per-pixel Kalman
+    filter over blocks.
+
+    Args:
+        batch, height, width, device, block, t_min, t_max, noise_var, causal,
+            min_gain: as ``StatisticalEstimator`` (no smoothing: the filter
+            does that).
+        phi: (2, 2) transition of X - m per block; q: (2, 2) or (qaa, qab,
+            qbb) the driving covariance; mean: m = (m_a, m_b), array-wide.
+        p0: (2, 2) covariance of the initial state X = m (default: the
+            model's stationary covariance Sigma = Phi Sigma Phi' + Q).
+        model_source: where the model came from (for the run's metadata).
+
+    Before the first block the correction uses the prior m. Invalid pixels
+    of a block (variance not above s_v^2) keep the prediction and are
+    counted in ``invalid_counts``.
+
+    Attributes (beyond ``StatisticalEstimator``'s):
+        p_aa, p_ab, p_bb: the filtered covariance P, wp.array float32 (B*H*W,).
+    """
+
+    method = "kalman"
+    kernel_modules = StatisticalEstimator.kernel_modules + (kalman_kernels,)
+    state_arrays = StatisticalEstimator.state_arrays + ("p_aa", "p_ab", "p_bb")
+
+    def __init__(self, batch, height, width, device=None, *, phi=((0.9, 0.0), (0.0, 0.9)),
+                 q=((1e-4, 0.0), (0.0, 1e-4)), mean=(1.0, 0.0), p0=None, block: int = 64,
+                 t_min: float | None = None, t_max: float | None = None, noise_var: float = 0.0,
+                 causal: bool = True, min_gain: float = 1e-3, model_source: str = "given"):
+        super().__init__(batch, height, width, device, block=block, t_min=t_min, t_max=t_max, noise_var=noise_var,
+                         smoothing=0.0, causal=causal, min_gain=min_gain)
+        self.phi, self.q, self.mean_x = check_model(phi, q, mean)
+        self.model_source = str(model_source)
+        if p0 is None:
+            p0 = stationary_model_covariance(self.phi, self.q)
+        p0 = np.asarray(p0, dtype=np.float64).reshape(2, 2)
+        n, dev = self.num_pixels, self.device
+        self.p_aa = wp.full(n, float(p0[0, 0]), dtype=wp.float32, device=dev)
+        self.p_ab = wp.full(n, float(0.5 * (p0[0, 1] + p0[1, 0])), dtype=wp.float32, device=dev)
+        self.p_bb = wp.full(n, float(p0[1, 1]), dtype=wp.float32, device=dev)
+        ma, mb = (float(v) for v in self.mean_x)
+        self.detector_gain.fill_(ma)
+        self.detector_offset.fill_(mb)
+        self.gain.fill_(1.0 / ma)
+        self.offset.fill_(-mb / ma)
+
+    @property
+    def parameters(self) -> dict:
+        return {"block": self.block, "t_min": self.t_min, "t_max": self.t_max, "noise_var": self.noise_var,
+                "causal": self.causal, "phi": self.phi.tolist(), "q": self.q.tolist(),
+                "mean": self.mean_x.tolist(), "model": self.model_source}
+
+    def _finish_block(self):
+        n = float(self.in_block)
+        if self.t_min is None:
+            self.t_min, self.t_max = self._estimate_range(n)
+        phi, q, m = self.phi, self.q, self.mean_x
+        wp.launch(kalman_kernels.update_kalman_block, self.num_pixels,
+                  inputs=[n, self.t_min, self.t_max, self.noise_var, self.min_gain,
+                          float(phi[0, 0]), float(phi[0, 1]), float(phi[1, 0]), float(phi[1, 1]),
+                          float(q[0, 0]), float(q[0, 1]), float(q[1, 1]), float(m[0]), float(m[1]),
+                          self.shift, self.mean, self.m2],
+                  outputs=[self.detector_gain, self.detector_offset, self.p_aa, self.p_ab, self.p_bb, self.gain,
+                           self.offset, self.invalid], device=self.device)
+        self.invalid_counts.append(self.invalid.numpy().reshape(self.batch, -1).sum(axis=1))
+        self.last_block_frames = int(n)
+        self.in_block = 0
+        self._notify()
+
+    def covariance(self) -> np.ndarray:
+        """P per pixel, float64 (B*H*W, 2, 2)."""
+        a, c, b = (v.numpy().astype(np.float64) for v in (self.p_aa, self.p_ab, self.p_bb))
+        return np.stack([np.stack([a, c], -1), np.stack([c, b], -1)], -2)
+
+
+def fit_self_model(chunks, batch, height, width, device=None, *, block=64, t_min=None, t_max=None, noise_var=0.0,
+                   kind="generalized", estimator="eiv") -> dict:
+    """The first pass of ``--model-from self``: the statistical estimator over
+    the sequence, the model fitted to its history (nuc_warp/model.py, default
+    the errors-in-variables estimator) and turned into the filter's model.
+
+    Args:
+        chunks: iterable of frame chunks, float32 normalised (n, B, H, W) or
+            flat (n*B*H*W,) on the host or the device.
+        kind: ``generalized`` (Phi and Q = Sigma - Phi Sigma Phi') or
+            ``diagonal`` (Torres & Hayat: Phi = diag(alpha, beta),
+            Q = diag((1 - alpha^2) s_a^2, (1 - beta^2) s_b^2)).
+        estimator: the correlation estimator (``eiv``, ``centered``).
+
+    Returns:
+        {"phi", "q", "mean" (NumPy float64), "t_min", "t_max" (the range the
+        pass used, estimated when not given), "blocks", "kind", "estimator",
+        "q_clipped": True where Q's negative eigenvalue was set to 0}.
+
+    Sigma is the array-average of the pixels' centred R(0) (the estimation
+    noise removed for eiv); a generalized Q that is not positive
+    semi-definite has its negative eigenvalue set to 0.
+    """
+    from .estimator import to_device_frames
+    from .model import CorrelationAccumulator, StatisticalNoise, fit_model
+
+    if kind not in MODELS:
+        raise InputError(f"--kalman-model must be one of {', '.join(MODELS)}, got '{kind}'")
+    est = StatisticalEstimator(batch, height, width, device, block=block, t_min=t_min, t_max=t_max,
+                               noise_var=noise_var)
+    acc = CorrelationAccumulator(est.num_pixels, est.device)
+    noise = StatisticalNoise(est)
+    est.observers += [acc.observer, noise.observer]
+    for chunk in chunks:
+        frames = chunk if isinstance(chunk, wp.array) else to_device_frames(np.asarray(chunk, np.float32), est.device)
+        est.process(frames)
+    est.finish()
+    if acc.count < 3:
+        raise InputError(f"--model-from self needs at least 3 blocks of the statistical estimator to fit the model, "
+                         f"got {acc.count} (use a smaller --block or give --phi/--q/--mean)")
+    fit = fit_model(acc, estimator, noise=noise if estimator == "eiv" else None)
+    r0, _, _, _ = acc.correlations(estimator if estimator == "eiv" else "centered", "population")
+    if estimator == "eiv":
+        r0 = r0 - noise.mean()
+    finite = np.isfinite(r0).all(axis=(1, 2))
+    sigma = r0[finite].mean(axis=0)
+    sigma = 0.5 * (sigma + sigma.T)
+    phi = np.asarray(fit["array"]["phi"], dtype=np.float64)
+    clipped = False
+    if kind == "generalized":
+        q = sigma - phi @ sigma @ phi.T
+        w, v = np.linalg.eigh(0.5 * (q + q.T))
+        clipped = bool(w.min() < 0)
+        q = (v * np.clip(w, 0.0, None)) @ v.T
+    else:
+        alpha, beta = (float(x) for x in np.asarray(fit["array"]["diagonal"]))
+        phi, q = diagonal_model(sigma, alpha, beta)
+        if not (abs(alpha) < 1 and abs(beta) < 1):
+            raise InputError(f"the diagonal model fitted to the statistical history is not stable "
+                             f"(alpha {alpha:.4g}, beta {beta:.4g}): give --phi/--q/--mean")
+    if np.abs(np.linalg.eigvals(phi)).max() >= 1.0:
+        raise InputError(f"the model fitted to the statistical history is not stable (phi {phi.tolist()}): "
+                         f"give --phi/--q/--mean")
+    return {"phi": phi, "q": q, "mean": np.asarray(fit["centre"], dtype=np.float64), "t_min": est.t_min,
+            "t_max": est.t_max, "blocks": acc.count, "kind": kind, "estimator": estimator, "q_clipped": clipped}
+
+
+def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 32) -> dict:
+    """The KalmanEstimator keywords from the CLI's parameters: ``phi``, ``q``,
+    ``mean`` given (all three), ``model_from`` a ``nuc-warp model`` report.json
+    (``model_from_report``), or ``model_from="self"``: the first pass
+    (``fit_self_model``) over the readers (one batch of the same shape) with
+    ``kalman_model`` generalized or diagonal; its irradiance range is kept
+    for the filter."""
+    import logging
+
+    params = dict(params)
+    model_from = params.pop("model_from", "self") or "self"
+    kind = params.pop("kalman_model", "generalized") or "generalized"
+    phi, q, mean = params.pop("phi", None), params.pop("q", None), params.pop("mean", None)
+    given = [v is not None for v in (phi, q, mean)]
+    if any(given):
+        if not all(given):
+            raise InputError("--phi, --q and --mean give the Kalman model together: give all three, or none "
+                             "(--model-from self fits it)")
+        params.pop("model_method", None)
+        return {**params, "phi": phi, "q": q, "mean": mean, "model_source": "given"}
+    if model_from != "self":
+        method = params.pop("model_method", None)
+        return {**params, **model_from_report(model_from, kind, method, params)}
+    params.pop("model_method", None)
+    if kind not in MODELS:
+        raise InputError(f"--kalman-model must be one of {', '.join(MODELS)}, got '{kind}'")
+    _, height, width = readers[0].shape
+
+    def chunks():
+        for parts in zip(*(r.chunks(chunk_frames) for r in readers)):
+            yield np.stack([h for _, h in parts], axis=1)
+
+    fit = fit_self_model(chunks(), len(readers), height, width, device, block=params.get("block", 64),
+                         t_min=params.get("t_min"), t_max=params.get("t_max"),
+                         noise_var=params.get("noise_var", 0.0), kind=kind)
+    logging.getLogger(__name__).info("kalman model (%s, eiv fit of %d statistical blocks): phi %s, q %s, mean %s",
+                                     kind, fit["blocks"], fit["phi"].tolist(), fit["q"].tolist(),
+                                     fit["mean"].tolist())
+    return {**params, "phi": fit["phi"], "q": fit["q"], "mean": fit["mean"], "t_min": fit["t_min"],
+            "t_max": fit["t_max"], "model_source": f"self ({kind}, eiv)"}
+
+
+def model_from_report(path: str, kind: str = "generalized", method: str | None = None, params: dict | None = None):
+    """Phi, Q, m from a ``nuc-warp model`` report.json: the array-level fit of
+    ``method`` (default: statistical when the report has it, else its only
+    method). ``generalized`` takes its Phi and Q; ``diagonal`` its (alpha,
+    beta) and the stationary variances of the generalized fit. The report's a
+    and b are defined by its irradiance range: a run without --tmin/--tmax
+    takes it; one with a different range is an error."""
+    import json
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            report = json.load(f)
+        methods = report["methods"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"--model-from takes 'self' or a nuc-warp model report.json; {path}: {exc}") from None
+    if method is None:
+        method = "statistical" if "statistical" in methods else (next(iter(methods)) if len(methods) == 1 else None)
+        if method is None:
+            raise InputError(f"{path} has the fits of {', '.join(methods)}: name one with --model-method")
+    if method not in methods:
+        raise InputError(f"{path} has no fit of '{method}' (it has {', '.join(methods)})")
+    fit = methods[method]
+    centre = fit.get("centre")
+    if centre is None or any(v is None for v in centre) or fit.get("estimator") == "raw":
+        raise InputError(f"{path}: the {method} fit has no population mean (estimator {fit.get('estimator')}, "
+                         f"centre per pixel or none): refit with --estimator eiv or centered --centre population")
+    phi = np.asarray(fit["phi"], dtype=np.float64)
+    q = np.asarray(fit["q"], dtype=np.float64)
+    diagonal = fit["diagonal"]
+    phi, q = model_from_fit({"phi": phi, "q": q, "diagonal": (diagonal["alpha"], diagonal["beta"])}, kind)
+    w, v = np.linalg.eigh(0.5 * (q + q.T))
+    q = (v * np.clip(w, 0.0, None)) @ v.T
+    out = {"phi": phi, "q": q, "mean": np.asarray(centre, dtype=np.float64),
+           "model_source": f"{path} ({method}, {kind})"}
+    rng = fit.get("irradiance_range")
+    params = params or {}
+    if rng is not None:
+        if params.get("t_min") is None:
+            out["t_min"], out["t_max"] = float(rng[0]), float(rng[1])
+        elif not np.allclose([params["t_min"], params["t_max"]], rng, rtol=1e-6):
+            raise InputError(f"{path}: its model is in units of the irradiance range {rng[0]:g}..{rng[1]:g}, the run "
+                             f"gives {params['t_min']:g}..{params['t_max']:g}: drop --tmin/--tmax or give the same")
+    return out

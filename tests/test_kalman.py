@@ -1,0 +1,238 @@
+"""Kalman-filter NUC (issue 11): the kernel vs the float64 NumPy reference,
+the observation noise vs a Monte Carlo, the P- -> infinity limit."""
+
+import numpy as np
+import pytest
+
+from nuc_warp import InputError, StatisticalEstimator
+from nuc_warp.estimator import collect_history, to_device_frames
+from nuc_warp.kalman import KalmanEstimator, diagonal_model, stationary_model_covariance
+from nuc_warp.reference import kalman_filter, kalman_observation_noise
+from nuc_warp.simulate import simulate_sequence
+
+PHI = ((0.9, -0.3), (0.1, 0.8))
+T_MIN, T_MAX, NOISE = 0.2, 0.7, 0.002
+
+
+def drift_sequence(blocks=30, block=100, drive=0.02, height=16, width=20, seed=5):
+    sim = simulate_sequence(blocks * block, height, width, block_length=block, phi=PHI, drive_std=(drive, drive),
+                            mean=(1.0, 0.05), scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE,
+                            bits=None, seed=seed)
+    return sim, sim.frames.astype(np.float32)
+
+
+def true_q(drive):
+    return np.diag([drive**2, drive**2])
+
+
+@pytest.mark.parametrize("block", [25, 100])
+def test_observation_noise_matches_monte_carlo(block):
+    # z1 = sqrt(s^2 - s_v^2)/s_T over L uniform samples plus read noise:
+    # its variance vs R11, and ybar's vs R22 (200 000 blocks: 0.3 % sampling error)
+    rng = np.random.default_rng(7)
+    a, b, noise = 1.1, 0.05, 0.02
+    y = a * rng.uniform(T_MIN, T_MAX, (block, 200_000)) + b + rng.normal(0.0, noise, (block, 200_000))
+    st = (T_MAX - T_MIN) / np.sqrt(12.0)
+    z1 = np.sqrt(np.maximum(y.var(axis=0, ddof=1) - noise**2, 0.0)) / st
+    r = kalman_observation_noise(a, block, T_MIN, T_MAX, noise**2)
+    assert z1.var() == pytest.approx(r[0], rel=0.03)
+    assert y.mean(axis=0).var() == pytest.approx(r[1], rel=0.02)
+    # Cov(z1, ybar) ~ 0 (the uniform's third central moment is 0)
+    assert abs(np.corrcoef(z1, y.mean(axis=0))[0, 1]) < 0.01
+
+
+def test_kernel_matches_numpy_reference_over_30_blocks(device):
+    sim, frames = drift_sequence()
+    q = true_q(0.02)
+    est = KalmanEstimator(1, 16, 20, device, phi=PHI, q=q, mean=(1.0, 0.05), block=100, t_min=T_MIN, t_max=T_MAX,
+                          noise_var=NOISE**2)
+    history = collect_history(est)
+    est.process(to_device_frames(frames, device))
+    assert len(history) == 30
+    ref = kalman_filter(frames.reshape(frames.shape[0], -1), 100, PHI, q, (1.0, 0.05), T_MIN, T_MAX, NOISE**2)
+    got_a = np.array([h[0].ravel() for h in history])
+    got_b = np.array([h[1].ravel() for h in history])
+    np.testing.assert_allclose(got_a, ref[:, :, 0], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(got_b, ref[:, :, 1], rtol=0, atol=1e-5)
+    p = est.covariance()
+    assert (p[:, 0, 0] > 0).all() and (np.linalg.det(p) > 0).all()
+    # the filter beats the block estimate vs the truth
+    assert np.abs(got_a[5:] - sim.gain[5:].reshape(25, -1)).mean() < 0.05
+
+
+def test_infinite_prior_returns_the_statistical_estimate(device):
+    # P- -> infinity: K -> H^-1, a = sqrt(s^2 - s_v^2)/s_T and b = ybar - a Tbar
+    _, frames = drift_sequence(blocks=3)
+    big = np.diag([1e12, 1e12])
+    kal = KalmanEstimator(1, 16, 20, device, phi=PHI, q=big, mean=(1.0, 0.05), p0=big, block=100, t_min=T_MIN,
+                          t_max=T_MAX, noise_var=NOISE**2)
+    stat = StatisticalEstimator(1, 16, 20, device, block=100, t_min=T_MIN, t_max=T_MAX, noise_var=NOISE**2)
+    hk, hs = collect_history(kal), collect_history(stat)
+    kal.process(to_device_frames(frames, device))
+    stat.process(to_device_frames(frames, device))
+    assert len(hk) == len(hs) == 3
+    for (ka, kb), (sa, sb) in zip(hk, hs):
+        np.testing.assert_allclose(ka, sa, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(kb, sb, rtol=0, atol=1e-6)
+
+
+def test_invalid_pixels_keep_the_prediction(device):
+    _, frames = drift_sequence(blocks=2)
+    frames[:, 3, 4] = 0.0  # dead
+    m = (1.0, 0.05)
+    est = KalmanEstimator(1, 16, 20, device, phi=PHI, q=true_q(0.02), mean=m, block=100, t_min=T_MIN, t_max=T_MAX,
+                          noise_var=NOISE**2)
+    corrected = est.process(to_device_frames(frames, device)).numpy()
+    assert np.isfinite(corrected).all()
+    assert [c.tolist() for c in est.invalid_counts] == [[1], [1]]
+    a, b = est.parameter_maps()
+    # the prediction from X = m stays m
+    assert a[0, 3, 4] == pytest.approx(m[0], abs=1e-6) and b[0, 3, 4] == pytest.approx(m[1], abs=1e-6)
+    assert est.invalid_mask()[0, 3, 4] == 1 and est.invalid_mask().sum() == 1
+
+
+def test_noncausal_uses_the_blocks_own_estimate_and_state_round_trips(device):
+    _, frames = drift_sequence(blocks=2)
+    est = KalmanEstimator(1, 16, 20, device, phi=PHI, q=true_q(0.02), mean=(1.0, 0.05), block=100, t_min=T_MIN,
+                          t_max=T_MAX, noise_var=NOISE**2, causal=False)
+    history = collect_history(est)
+    assert est.lookahead == 100
+    est.accumulate(to_device_frames(frames[:100], device))
+    corrected = est.correct(to_device_frames(frames[:100], device)).numpy().reshape(100, 16, 20)
+    a, b = history[-1]
+    np.testing.assert_allclose(corrected[0], (frames[0] - b[0]) / a[0], rtol=1e-5, atol=1e-6)
+    state = est.state_dict()
+    assert {"p_aa", "p_ab", "p_bb"} <= set(state)
+    other = KalmanEstimator(1, 16, 20, device, phi=PHI, q=true_q(0.02), mean=(1.0, 0.05), block=100, t_min=T_MIN,
+                            t_max=T_MAX, noise_var=NOISE**2, causal=False)
+    other.load_state_dict(state)
+    for e in (est, other):
+        e.accumulate(to_device_frames(frames[100:], device))
+    np.testing.assert_array_equal(est.detector_gain.numpy(), other.detector_gain.numpy())
+    np.testing.assert_array_equal(est.p_ab.numpy(), other.p_ab.numpy())
+
+
+def test_diagonal_model_and_bad_models():
+    phi, q = diagonal_model(np.array([[0.04, 0.01], [0.01, 0.09]]), 0.9, 0.5)
+    np.testing.assert_allclose(phi, np.diag([0.9, 0.5]))
+    np.testing.assert_allclose(q, np.diag([0.19 * 0.04, 0.75 * 0.09]))
+    np.testing.assert_allclose(stationary_model_covariance(phi, q), np.diag([0.04, 0.09]))
+    with pytest.raises(InputError, match="spectral radius"):
+        KalmanEstimator(1, 4, 4, "cpu", phi=((1.0, 0.0), (0.0, 0.5)), q=(1e-4, 0, 1e-4))
+    with pytest.raises(InputError, match="positive semi-definite"):
+        KalmanEstimator(1, 4, 4, "cpu", q=(1e-4, 1e-3, 1e-4))
+    with pytest.raises(InputError, match="mean gain"):
+        KalmanEstimator(1, 4, 4, "cpu", mean=(0.0, 0.0))
+
+
+def test_slow_drift_generalized_beats_diagonal_beats_statistical():
+    # the issue's slow drift (driving std 0.02, Phi [[0.9, -0.3], [0.1, 0.8]], L = 100), models fitted
+    # to the statistical history with eiv (bench/kalman_eval.py: 0.0455, 0.0278, 0.0255; true model 0.0255)
+    from nuc_warp.kalman import fit_self_model
+
+    sim, frames = drift_sequence(height=32, width=40, seed=0)
+    common = dict(block=100, t_min=T_MIN, t_max=T_MAX, noise_var=NOISE**2)
+    truth = sim.gain[5:].reshape(25, -1)
+    rmse = {}
+    for name in ("statistical", "diagonal", "generalized"):
+        if name == "statistical":
+            est = StatisticalEstimator(1, 32, 40, "cpu", **common)
+        else:
+            fit = fit_self_model([frames], 1, 32, 40, "cpu", kind=name, **common)
+            assert fit["blocks"] == 30 and fit["estimator"] == "eiv"
+            est = KalmanEstimator(1, 32, 40, "cpu", phi=fit["phi"], q=fit["q"], mean=fit["mean"], **common)
+            if name == "generalized":
+                np.testing.assert_allclose(fit["phi"], PHI, atol=0.03)
+        history = collect_history(est)
+        est.process(to_device_frames(frames, "cpu"))
+        a = np.array([h[0].ravel() for h in history])[5:]
+        rmse[name] = float(np.sqrt(((a - truth) ** 2).mean()))
+    assert rmse["generalized"] < 0.97 * rmse["diagonal"] < 0.97 * 0.7 * rmse["statistical"], rmse
+
+
+def test_cli_kalman_model_from_self_end_to_end(tmp_path, capsys):
+    import json
+
+    from nuc_warp.cli import main
+    from nuc_warp.exr import read_exr
+    from nuc_warp.kalman import fit_self_model
+
+    sim = simulate_sequence(600, 16, 20, block_length=50, phi=PHI, drive_std=(0.02, 0.02), mean=(1.0, 0.05),
+                            scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE, bits=14, seed=3)
+    np.save(tmp_path / "sim.npy", sim.frames)
+    out = tmp_path / "out"
+    argv = ["correct", str(tmp_path / "sim.npy"), "--bits", "14", "-o", str(out), "--quiet", "--device", "cpu",
+            "--method", "kalman", "--block", "50", "--tmin", "0.2", "--tmax", "0.7", "--noise-var", str(NOISE**2),
+            "--units", "normalized", "--float"]
+    assert main(argv) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["method"] == "kalman" and run["status"] == "complete"
+    assert run["parameters"]["model"] == "self (generalized, eiv)"
+    maps, attrs = read_exr(str(out / "parameters.exr"))
+    assert sorted(attrs["channelnames"]) == ["gain", "invalid", "offset"]
+    gain = maps[:, :, attrs["channelnames"].index("gain")]
+    # the same as the library's two passes
+    frames = sim.frames.astype(np.float32) / np.float32(sim.full_scale)
+    common = dict(block=50, t_min=T_MIN, t_max=T_MAX, noise_var=NOISE**2)
+    fit = fit_self_model([frames], 1, 16, 20, "cpu", **common)
+    # (the reader normalises in float64: the moments differ in the last float32 bits)
+    np.testing.assert_allclose(run["parameters"]["phi"], fit["phi"], rtol=0, atol=1e-5)
+    est = KalmanEstimator(1, 16, 20, "cpu", phi=fit["phi"], q=fit["q"], mean=fit["mean"], **common)
+    est.process(to_device_frames(frames, "cpu"))
+    np.testing.assert_allclose(gain, est.parameter_maps()[0][0], rtol=0, atol=1e-5)
+    assert np.sqrt(((gain - sim.gain[-1]) ** 2).mean()) < 0.05
+    corrected, _ = read_exr(str(out / "frame_000599.exr"))
+    assert corrected.shape[:2] == (16, 20) and np.isfinite(corrected).all()
+    # a diagonal model given directly runs too, and the options are checked
+    assert main(argv + ["--phi", "0.9", "0", "0", "0.8", "--q", "1e-4", "0", "1e-4", "--mean", "1", "0.05",
+                        "--overwrite"]) == 0
+    assert json.loads((out / "run.json").read_text())["parameters"]["phi"] == [[0.9, 0.0], [0.0, 0.8]]
+    # the model of a nuc-warp model report: the same fit as the first pass
+    assert main(["model", str(tmp_path / "sim.npy"), "--bits", "14", "-o", str(tmp_path / "rep"), "--quiet",
+                 "--device", "cpu", "--methods", "statistical", "--block", "50", "--tmin", "0.2", "--tmax", "0.7",
+                 "--noise-var", str(NOISE**2), "--estimator", "eiv"]) == 0
+    report = str(tmp_path / "rep" / "report.json")
+    assert main(argv[:9] + ["--method", "kalman", "--block", "50", "--noise-var", str(NOISE**2), "--model-from",
+                            report, "--overwrite"]) == 0
+    params = json.loads((out / "run.json").read_text())["parameters"]
+    assert params["model"] == f"{report} (statistical, generalized)" and params["t_min"] == T_MIN
+    np.testing.assert_allclose(params["phi"], fit["phi"], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(params["q"], fit["q"], rtol=0, atol=1e-6)
+    assert main(argv + ["--model-from", report, "--kalman-model", "diagonal", "--overwrite"]) == 0
+    params = json.loads((out / "run.json").read_text())["parameters"]
+    assert params["phi"][0][1] == params["phi"][1][0] == 0.0
+    for bad, message in ((["--phi", "0.9", "0", "0", "0.8"], "give all three"),
+                         (["--model-from", report, "--tmax", "0.8"], "irradiance range 0.2..0.7"),
+                         (["--model-from", report, "--model-method", "lms"], "has no fit of 'lms'"),
+                         (["--smoothing", "0.5"], "--smoothing applies to --method statistical only"),
+                         (["--model-from", "x.json"], "--model-from takes 'self'")):
+        assert main(argv + ["--overwrite"] + bad) == 2
+        assert message in capsys.readouterr().err
+
+
+def test_cli_kalman_option_needs_the_method():
+    from nuc_warp.cli import build_parser, check_method_options
+
+    args = build_parser().parse_args(["correct", "x.npy", "--method", "statistical", "--kalman-model", "diagonal"])
+    with pytest.raises(InputError, match="--kalman-model applies to --method kalman only"):
+        check_method_options(args)
+
+
+def test_model_report_of_the_filter(tmp_path):
+    import json
+
+    from nuc_warp.cli import main
+
+    sim = simulate_sequence(600, 16, 20, block_length=50, phi=PHI, drive_std=(0.02, 0.02), mean=(1.0, 0.05),
+                            scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE, bits=14, seed=3)
+    np.save(tmp_path / "sim.npy", sim.frames)
+    assert main(["model", str(tmp_path / "sim.npy"), "--bits", "14", "-o", str(tmp_path / "rep"), "--quiet",
+                 "--device", "cpu", "--methods", "statistical,kalman", "--block", "50", "--tmin", "0.2", "--tmax",
+                 "0.7", "--noise-var", str(NOISE**2), "--estimator", "eiv"]) == 0
+    report = json.loads((tmp_path / "rep" / "report.json").read_text())
+    stat, kal = report["methods"]["statistical"], report["methods"]["kalman"]
+    assert stat["estimator"] == "eiv" and kal["estimator"] == "centered"  # the filtered history is not white noise
+    assert kal["samples"] == stat["samples"] == 12
+    assert kal["parameters"]["model"] == "self (generalized, eiv)"
+    # the filtered history is smoother than the block estimates: its a priori prediction error is smaller
+    assert kal["mse"]["generalized"] < stat["mse"]["generalized"]
