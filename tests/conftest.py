@@ -10,11 +10,12 @@ wp.config.quiet = True
 wp.config.log_level = wp.LOG_WARNING
 wp.init()
 
-from nuc_warp.kernels import (block_stats, constraint, correlation, filters, lms, mat22, parameters,  # noqa: E402
+from nuc_warp.kernels import (block_stats, constraint, correlation, filters, kalman, lms, mat22, parameters,  # noqa: E402,E501
                               prediction, rls, roughness)
 
 DEVICES = ["cpu"] + [f"cuda:{i}" for i in range(wp.get_cuda_device_count())]
-KERNEL_MODULES = [block_stats, constraint, correlation, filters, lms, mat22, parameters, prediction, rls, roughness]
+KERNEL_MODULES = [block_stats, constraint, correlation, filters, kalman, lms, mat22, parameters, prediction, rls,
+                  roughness]
 SHARED_DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
 
 

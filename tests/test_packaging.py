@@ -17,8 +17,8 @@ def test_wheel_contains_the_kernel_modules(tmp_path):
     assert result.returncode == 0, result.stderr
     wheel, = [f for f in os.listdir(tmp_path) if f.endswith(".whl")]
     names = zipfile.ZipFile(tmp_path / wheel).namelist()
-    for module in ("block_stats", "correlation", "filters", "lms", "mat22", "parameters", "prediction", "rls",
-                   "roughness", "strips"):
+    for module in ("block_stats", "constraint", "correlation", "filters", "kalman", "lms", "mat22", "parameters",
+                   "prediction", "rls", "roughness", "strips"):
         assert f"nuc_warp/kernels/{module}.py" in names
     assert "nuc_warp/data/lepton_grass_fpn.npz" in names
     assert not [n for n in names if n.startswith("kernels/")]
