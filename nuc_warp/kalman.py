@@ -233,12 +233,21 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
         if not all(given):
             raise InputError("--phi, --q and --mean give the Kalman model together: give all three, or none "
                              "(--model-from self fits it)")
+        # a given model is used as it is: the options that choose a fitted one would be ignored without a word
+        ignored = [flag for flag, set_ in (("--model-from", model_from != "self"),
+                                           ("--kalman-model", kind != "generalized"),
+                                           ("--model-method", params.get("model_method") is not None)) if set_]
+        if ignored:
+            raise InputError(f"--phi, --q and --mean give the Kalman model, which {' and '.join(ignored)} would "
+                             "choose otherwise: drop one or the other")
         params.pop("model_method", None)
         return {**params, "phi": phi, "q": q, "mean": mean, "model_source": "given"}
     if model_from != "self":
         method = params.pop("model_method", None)
         return {**params, **model_from_report(model_from, kind, method, params)}
-    params.pop("model_method", None)
+    if params.pop("model_method", None) is not None:
+        raise InputError("--model-method chooses the fit of a --model-from REPORT.json, not of --model-from self: "
+                         "drop it or give the report")
     if kind not in MODELS:
         raise InputError(f"--kalman-model must be one of {', '.join(MODELS)}, got '{kind}'")
     _, height, width = readers[0].shape

@@ -201,11 +201,17 @@ def test_cli_kalman_model_from_self_end_to_end(tmp_path, capsys):
     assert main(argv + ["--model-from", report, "--kalman-model", "diagonal", "--overwrite"]) == 0
     params = json.loads((out / "run.json").read_text())["parameters"]
     assert params["phi"][0][1] == params["phi"][1][0] == 0.0
+    given = ["--phi", "0.9", "0", "0", "0.8", "--q", "1e-4", "0", "1e-4", "--mean", "1", "0"]
     for bad, message in ((["--phi", "0.9", "0", "0", "0.8"], "give all three"),
                          (["--model-from", report, "--tmax", "0.8"], "irradiance range 0.2..0.7"),
                          (["--model-from", report, "--model-method", "lms"], "has no fit of 'lms'"),
                          (["--smoothing", "0.5"], "--smoothing applies to --method statistical only"),
-                         (["--model-from", "x.json"], "--model-from takes 'self'")):
+                         (["--model-from", "x.json"], "--model-from takes 'self'"),
+                         # a given model with the options that choose a fitted one: not silently ignored
+                         (["--model-from", report, *given], "--model-from would choose otherwise"),
+                         (["--kalman-model", "diagonal", *given], "--kalman-model would choose otherwise"),
+                         (["--model-method", "lms", *given], "--model-method would choose otherwise"),
+                         (["--model-method", "lms"], "not of --model-from self")):
         assert main(argv + ["--overwrite"] + bad) == 2
         assert message in capsys.readouterr().err
 
