@@ -198,7 +198,18 @@ def _process_alive(pid: int) -> bool:
         return False
     except PermissionError:  # alive, another user's
         return True
-    return True
+    return not _zombie(pid)
+
+
+def _zombie(pid: int) -> bool:
+    """A process killed but not yet reaped by its parent (Linux /proc; False
+    elsewhere): it holds no files open and renames nothing, so its temporary
+    files are stale, e.g. those of a Dask worker killed a moment ago."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()[0] == b"Z"
+    except (OSError, IndexError):
+        return False
 
 
 def read_exr(path: str) -> tuple:

@@ -1,6 +1,7 @@
 """The streaming pipeline: same output as the simple loop, CUDA graphs, errors."""
 
 import os
+import threading
 
 import numpy as np
 import pytest
@@ -70,10 +71,15 @@ def test_plan_reads_noncausal_blocks_twice():
 
 
 class FailingReader(ArrayReader):
-    def read(self, start, stop, out=None):
-        if start >= 16:
+    """Fails when the pipeline's reader thread reads frame 16 on: through
+    ``read`` (float frames) or ``read_counts`` (the CUDA pipeline uploads
+    integer counts as they are); the checks before the run, in the main
+    thread, read the frames unharmed."""
+
+    def read_counts(self, start, stop):
+        if start >= 16 and threading.current_thread() is not threading.main_thread():
             raise OSError("disk went away")
-        return super().read(start, stop, out)
+        return super().read_counts(start, stop)
 
 
 def no_partial_files(folder):

@@ -106,7 +106,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
     common = ["--method", method, *options, "--bits", "14", "--device", "cpu", "--chunk", "4", "--quiet"]
     out = tmp_path / "out"
     folders = [str(out)] if len(inputs) == 1 else [str(out / "a"), str(out / "b")]
-    env = {**os.environ, "PYTHONPATH": ROOT}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")]))}
     proc = subprocess.Popen([sys.executable, "-c", SLOW_CLI, "correct", *inputs, "-o", str(out),
                              "--checkpoint-seconds", "0", "--writer-threads", "2", *common],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
