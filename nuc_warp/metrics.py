@@ -1,4 +1,5 @@
-"""Image-quality metrics: roughness (eq. 14) and PSNR against a known scene."""
+"""Image-quality metrics: roughness (eq. 14) and PSNR against a known scene;
+the a priori prediction MSE of a drift model against known parameters."""
 
 from __future__ import annotations
 
@@ -83,3 +84,40 @@ def psnr(image: np.ndarray, scene: np.ndarray) -> float:
 def mean_psnr(images: np.ndarray, scenes: np.ndarray) -> float:
     """Mean of ``psnr`` over frames (T, H, W)."""
     return float(np.mean([psnr(x, t) for x, t in zip(images, scenes)]))
+
+
+def one_step_prediction(est_a, est_b, phi, mean) -> tuple:
+    """X-_k = m + Phi (X^_{k-1} - m) of every block k from the estimates X^ =
+    [a, b] (K, ...) of blocks 0..K-1, with X^_{-1} = m (the prior before the
+    first block): (pred_a, pred_b) float64 (K, ...). A Kalman filter's a
+    priori state (kernels/kalman.py predicts the same way)."""
+    ea, eb = (np.asarray(v, dtype=np.float64) for v in (est_a, est_b))
+    phi = np.asarray(phi, dtype=np.float64).reshape(2, 2)
+    ma, mb = (float(v) for v in np.asarray(mean, dtype=np.float64).reshape(2))
+    da = np.concatenate([np.zeros_like(ea[:1]), ea[:-1] - ma])  # X^_{k-1} - m, zero for k = 0
+    db = np.concatenate([np.zeros_like(eb[:1]), eb[:-1] - mb])
+    return ma + phi[0, 0] * da + phi[0, 1] * db, mb + phi[1, 0] * da + phi[1, 1] * db
+
+
+def prediction_mse(est_a, est_b, true_a, true_b, phi, mean, burn: int = 0) -> tuple:
+    """A priori (one-step) prediction MSE of a Gauss-Markov model against the truth.
+
+    The prediction X-_k = m + Phi (X^_{k-1} - m) of every block k
+    (``one_step_prediction``) vs the true X_k; the mean squared error over
+    pixels and blocks k >= ``burn``.
+
+    Args:
+        est_a, est_b: (K, ...) estimates X^_k = [a, b] of blocks 0..K-1.
+        true_a, true_b: (K, ...) or longer, the true parameters of the blocks.
+        phi: (2, 2) transition; mean: m = (m_a, m_b).
+        burn: the first block counted.
+
+    Returns:
+        (mse_a, mse_b) float.
+    """
+    k = len(est_a)
+    if not 0 <= burn < k:
+        raise ValueError(f"burn-in {burn} outside 0..{k - 1} blocks")
+    pa, pb = one_step_prediction(est_a, est_b, phi, mean)
+    ta, tb = (np.asarray(v, dtype=np.float64)[:k] for v in (true_a, true_b))
+    return float(((pa - ta)[burn:] ** 2).mean()), float(((pb - tb)[burn:] ** 2).mean())
