@@ -275,3 +275,25 @@ def test_prediction_mse_against_the_truth():
     a, b = (np.array([h[i][0] for h in history]) for i in (0, 1))
     stat = prediction_mse(a, b, sim.gain, sim.offset, PHI, (1.0, 0.05), burn=burn)
     assert stat[0] > 1.5 * kf[0] and stat[1] > kf[1], (stat, kf)
+
+
+def test_kalman_eval_columns_against_the_truth():
+    # the bench's own columns (bench/kalman_eval.py evaluate) on a small slow-drift case
+    import importlib.util
+    import os
+
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench", "kalman_eval.py")
+    spec = importlib.util.spec_from_file_location("kalman_eval", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out, raw = bench.evaluate(0.02, 50, "slow", blocks=30, height=16, width=20, seed=2)
+    q = 0.02**2
+    kf, st = out["kf_true"], out["statistical"]
+    # the true-model filter: measured prediction MSE = its own mean P- (test above), above the floor Q
+    np.testing.assert_allclose([kf["pred_mse_a"], kf["pred_mse_b"]], [kf["pred_var_a"], kf["pred_var_b"]], rtol=0.1)
+    for m in out.values():
+        assert m["pred_mse_a"] > q and m["pred_mse_b"] > 0.95 * q
+    assert st["pred_mse_a"] > 1.5 * out["kf_generalized"]["pred_mse_a"]
+    assert out["kf_generalized"]["pred_mse_a"] < out["kf_diagonal"]["pred_mse_a"]
+    # PSNR: the filter's correction beats the statistical one's, which beats the raw frames at slow drift
+    assert kf["psnr"] > st["psnr"] + 0.3 and st["psnr"] > raw["psnr"] + 0.5, (kf["psnr"], st["psnr"], raw["psnr"])
