@@ -244,7 +244,7 @@ def test_model_report_of_the_filter(tmp_path):
     assert kal["mse"]["generalized"] < stat["mse"]["generalized"]
 
 
-def test_prediction_mse_against_the_truth():
+def test_prediction_mse_against_the_truth(device):
     # bench/kalman_eval.py's prediction-MSE column (nuc_warp.metrics.prediction_mse) on a small slow-drift case:
     # (1) predicting each block from the previous block's true X leaves only the driving noise, MSE = Q = drive^2;
     # (2) the true-model filter's empirical MSE equals its own expected one, the mean of P- = Phi P Phi' + Q,
@@ -258,26 +258,26 @@ def test_prediction_mse_against_the_truth():
     pa, pb = one_step_prediction(sim.gain, sim.offset, PHI, (1.0, 0.05))
     np.testing.assert_allclose([pa[0], pb[0]], [np.full((16, 20), 1.0), np.full((16, 20), 0.05)])  # the prior m
     common = dict(block=50, t_min=T_MIN, t_max=T_MAX, noise_var=NOISE**2)
-    est = KalmanEstimator(1, 16, 20, "cpu", phi=PHI, q=true_q(drive), mean=(1.0, 0.05), **common)
+    est = KalmanEstimator(1, 16, 20, device, phi=PHI, q=true_q(drive), mean=(1.0, 0.05), **common)
     posterior = [est.covariance().mean(axis=0)]
     history = collect_history(est)
     est.observers.append(lambda k, a, b: posterior.append(est.covariance().mean(axis=0)))
-    est.process(to_device_frames(frames, "cpu"))
+    est.process(to_device_frames(frames, device))
     a, b = (np.array([h[i][0] for h in history]) for i in (0, 1))
     kf = prediction_mse(a, b, sim.gain, sim.offset, PHI, (1.0, 0.05), burn=burn)
     phi = np.asarray(PHI)
     expected = np.mean([phi @ p @ phi.T + true_q(drive) for p in posterior[burn:30]], axis=0)
     np.testing.assert_allclose(kf, np.diag(expected), rtol=0.1)
     assert kf[0] > 1.5 * drive**2 and kf[1] > 1.05 * drive**2
-    st = StatisticalEstimator(1, 16, 20, "cpu", **common)
+    st = StatisticalEstimator(1, 16, 20, device, **common)
     history = collect_history(st)
-    st.process(to_device_frames(frames, "cpu"))
+    st.process(to_device_frames(frames, device))
     a, b = (np.array([h[i][0] for h in history]) for i in (0, 1))
     stat = prediction_mse(a, b, sim.gain, sim.offset, PHI, (1.0, 0.05), burn=burn)
     assert stat[0] > 1.5 * kf[0] and stat[1] > kf[1], (stat, kf)
 
 
-def test_kalman_eval_columns_against_the_truth():
+def test_kalman_eval_columns_against_the_truth(device):
     # the bench's own columns (bench/kalman_eval.py evaluate) on a small slow-drift case
     import importlib.util
     import os
@@ -286,7 +286,8 @@ def test_kalman_eval_columns_against_the_truth():
     spec = importlib.util.spec_from_file_location("kalman_eval", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    out, raw = bench.evaluate(0.02, 50, "slow", blocks=30, height=16, width=20, seed=2)
+    out, raw = bench.evaluate(0.02, 50, "slow", blocks=30, height=16, width=20, seed=2,
+                               device=device)
     q = 0.02**2
     kf, st = out["kf_true"], out["statistical"]
     # the true-model filter: measured prediction MSE = its own mean P- (test above), above the floor Q
