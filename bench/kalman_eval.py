@@ -176,7 +176,8 @@ def main():
     results = []
     t0 = time.perf_counter()
     for regime, drive, block in cases:
-        runs = [evaluate(drive, block, regime, args.blocks, *args.size, seed=s) for s in range(args.seeds)]
+        runs = [evaluate(drive, block, regime, args.blocks, *args.size, seed=s, device=args.device)
+                for s in range(args.seeds)]
         per_seed = [r for r, _ in runs]
         mean = {m: {k: float(np.mean([r[m][k] for r in per_seed])) for k in per_seed[0][m] if k != "phi"}
                 for m in per_seed[0]}
@@ -188,7 +189,7 @@ def main():
             f"/{v['pred_mse_b']:.3g}" for m, v in mean.items()), flush=True)
     print(f"{time.perf_counter() - t0:.0f} s", flush=True)
     with open(args.out, "w") as f:
-        json.dump({"size": args.size, "blocks": args.blocks, "burn_in": 5, "read_noise": READ_NOISE,
+        json.dump({"device": args.device, "size": args.size, "blocks": args.blocks, "burn_in": 5, "read_noise": READ_NOISE,
                    "psnr": "nuc_warp.metrics.mean_psnr over the frames of blocks >= burn_in: per frame 20 log10(peak /"
                            " RMSE) after the least-squares affine fit to the true scene, peak = the true frame's"
                            " max - min",
