@@ -189,7 +189,8 @@ def main():
             f"/{v['pred_mse_b']:.3g}" for m, v in mean.items()), flush=True)
     print(f"{time.perf_counter() - t0:.0f} s", flush=True)
     with open(args.out, "w") as f:
-        json.dump({"device": args.device, "size": args.size, "blocks": args.blocks, "burn_in": 5, "read_noise": READ_NOISE,
+        json.dump({"device": args.device, "size": args.size, "blocks": args.blocks, "burn_in": 5,
+                   "read_noise": READ_NOISE,
                    "psnr": "nuc_warp.metrics.mean_psnr over the frames of blocks >= burn_in: per frame 20 log10(peak /"
                            " RMSE) after the least-squares affine fit to the true scene, peak = the true frame's"
                            " max - min",
