@@ -24,7 +24,7 @@ import warp as wp
 from . import __version__
 from . import manifest as run_manifest
 from .errors import InputError
-from .exr import HALF_MAX, PIXEL_TYPES, FrameWriter, check_compression, check_targets, remove_stale_partials, write_exr
+from .exr import HALF_MAX, PIXEL_TYPES, FrameWriter, check_compression, check_targets, write_exr
 from .io import check_utf8_path
 from .kalman import KalmanEstimator, resolve_parameters as kalman_parameters
 from .lms import LMSEstimator
@@ -374,8 +374,6 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         probe_output_folder(folder)
     for r in readers:
         r.validate()
-    for folder in folders:  # temporary files of a killed earlier run
-        remove_stale_partials(folder)
     batch_root = outdir if len(readers) > 1 else None
     if batch_root:
         old_root = run_manifest.read_manifest(outdir)
@@ -455,7 +453,7 @@ def _start_records(readers, folders, writers, outdir, groups, estimators, method
             plan.append((k, new, old))
         plans.append(plan)
 
-    for folder in {outdir, *folders}:
+    for folder in {outdir, *folders}:  # temporary files of a killed earlier run, once every folder is checked
         run_manifest.remove_stale_temporaries(folder)
     records = []
     for g, plan in enumerate(plans):

@@ -1,7 +1,9 @@
 """EXR output through OpenImageIO: corrected frames and parameter maps.
 
 Every file is written under a temporary name in the target folder and renamed
-into place, so an interrupted run never leaves a half-written frame.
+into place, so an interrupted run never leaves a half-written frame (the
+next run removes a killed run's temporary files:
+``manifest.remove_stale_temporaries``).
 OpenImageIO writes wrong pixels from a 2D array, so images go out as
 (H, W, C).
 """
@@ -10,9 +12,7 @@ from __future__ import annotations
 
 import errno
 import json
-import logging
 import os
-import re
 import threading
 
 import numpy as np
@@ -22,14 +22,10 @@ from .errors import InputError
 LOSSLESS_COMPRESSIONS = ("zip", "zips", "piz", "rle", "none")
 LOSSY_COMPRESSIONS = ("dwaa", "dwab", "pxr24", "b44", "b44a")
 PIXEL_TYPES = ("half", "float")
-# write_exr's temporary files: ".<name>.<pid>.partial.exr" (and the older ".frame_*.partial.exr")
-_PARTIAL = re.compile(r"\.(?P<name>.+?)(?:\.(?P<pid>\d+))?\.partial\.exr")
 # below this many free bytes, a failed write is reported as a full disk
 _DISK_FULL_BYTES = 1 << 20
 # below this many (or 64 files' worth), a written file is read back before it is renamed into place
 _NEARLY_FULL_BYTES = 64 << 20
-
-log = logging.getLogger(__name__)
 
 HALF_MAX = 65504.0  # the largest finite half float
 
@@ -162,43 +158,6 @@ def _write_error(path: str, folder: str, reason: str, disk_full: bool = False) -
         return OSError(errno.ENOSPC, f"no space left on device ({free} bytes free; {reason})"
                        if disk_full else f"no space left on device ({free} bytes free)", path)
     return OSError(errno.EIO, f"write failed ({reason})", path)
-
-
-def remove_stale_partials(folder: str) -> list:
-    """Remove the temporary files that an earlier, killed run left in
-    ``folder`` (``write_exr`` removes its own unless killed by SIGKILL). A
-    file whose name carries the pid of a live process is kept: that run may
-    still rename it into place. Returns the paths removed."""
-    removed = []
-    try:
-        names = os.listdir(folder)
-    except OSError:
-        return removed
-    for name in names:
-        m = _PARTIAL.fullmatch(name)
-        if m is None or (m.group("pid") and _process_alive(int(m.group("pid")))):
-            continue
-        path = os.path.join(folder, name)
-        try:
-            os.remove(path)
-            removed.append(path)
-        except FileNotFoundError:
-            pass
-    if removed:
-        log.info("removed %d stale temporary file(s) in %s", len(removed), folder)
-    return removed
-
-
-def _process_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # alive, another user's
-        return True
-    return True
 
 
 def read_exr(path: str) -> tuple:

@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
+import re
 import time
 import uuid
 
@@ -38,6 +40,11 @@ from .exr import frame_name
 MANIFEST = "run.json"
 FORMAT = 1
 LIST_FILES = 64  # inputs of more files are recorded by count and digest only
+# the temporary files of a killed run: write_exr's and write_atomic's (run.json, checkpoints); remove_stale_temporaries
+_TEMPORARY = re.compile(r"\.(?P<name>.+?)(?:\.(?P<partial_pid>\d+))?\.partial\.exr"
+                        rf"|\.(?:{re.escape(MANIFEST)}|\.nuc-warp-checkpoint-\d+\.npz)\.(?P<tmp_pid>\d+)\.tmp")
+
+log = logging.getLogger(__name__)
 
 
 def checkpoint_name(group: int) -> str:
@@ -75,16 +82,55 @@ def write_atomic(path: str, write) -> None:
         os.close(fd)
 
 
-def remove_stale_temporaries(folder: str) -> None:
-    """Remove the temporary files of ``write_atomic`` (run.json, checkpoints)
-    that a killed run left in ``folder``."""
-    if not os.path.isdir(folder):
-        return
-    for name in os.listdir(folder):
-        if name.endswith(".tmp") and (name.startswith(f".{MANIFEST}.") or name.startswith(".nuc-warp-checkpoint-")):
-            path = os.path.join(folder, name)
-            if os.path.isfile(path) and not os.path.islink(path):
-                os.remove(path)
+def remove_stale_temporaries(folder: str) -> list:
+    """Remove the temporary files that an earlier, killed run left in
+    ``folder``; the writers remove their own unless killed by SIGKILL.
+    Returns the paths removed.
+
+    The one rule for every temporary file of nuc-warp: a file is removed when
+    its name is one a writer gives its temporary file and the writer named in
+    it is not running. The names are ``write_exr``'s
+    ``.<name>.<pid>.partial.exr`` (and ``.<name>.partial.exr``, from before
+    pids were in the name: no writer of it is running) and ``write_atomic``'s
+    ``.<name>.<pid>.tmp`` for ``run.json`` and the checkpoints. A file whose
+    pid is a live process, this one included, is kept: that run may still
+    rename it into place (a dead writer's pid taken again by another process
+    keeps its file too, until that process ends). Anything else, and a link
+    or folder of such a name, is left alone.
+    """
+    removed = []
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return removed
+    for name in names:
+        m = _TEMPORARY.fullmatch(name)
+        if m is None:
+            continue
+        pid = m.group("partial_pid") or m.group("tmp_pid")
+        path = os.path.join(folder, name)
+        if (pid and _process_alive(int(pid))) or not os.path.isfile(path) or os.path.islink(path):
+            continue
+        try:
+            os.remove(path)
+            removed.append(path)
+        except FileNotFoundError:
+            pass
+    if removed:
+        log.info("removed %d stale temporary file(s) in %s", len(removed), folder)
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
 
 
 def write_manifest(folder: str, manifest: dict) -> None:

@@ -1,6 +1,7 @@
 """Shared fixtures: every kernel test runs on every available Warp device."""
 
 import os
+import subprocess
 
 import numpy as np
 import pytest
@@ -35,6 +36,17 @@ def device(request):
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture
+def dead_pid():
+    """The pid of a process that has ended (it ran and was waited for), for
+    files named after a writer that is no longer running."""
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    with pytest.raises(ProcessLookupError):  # not taken again yet
+        os.kill(proc.pid, 0)
+    return proc.pid
 
 
 def shared_data(name):

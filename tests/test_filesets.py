@@ -9,8 +9,9 @@ import pytest
 
 from nuc_warp import InputError, open_sequence
 from nuc_warp.correct import correct_sequences
-from nuc_warp.exr import read_exr, remove_stale_partials, write_exr
+from nuc_warp.exr import read_exr, write_exr
 from nuc_warp.io import ArrayReader, natural_key
+from nuc_warp.manifest import remove_stale_temporaries
 
 from test_errors import BAD_NAME, write_tiff
 
@@ -105,11 +106,11 @@ def test_an_output_frame_that_is_an_input_file_is_refused(tmp_path, kind):
     assert sorted(os.listdir(tmp_path / "out")) == ["frame_000001.exr"]
 
 
-def test_stale_temporary_files_are_removed_at_the_next_run(tmp_path):
+def test_stale_temporary_files_are_removed_at_the_next_run(tmp_path, dead_pid):
     out = tmp_path / "out"
     out.mkdir()
-    dead = 2**22 + 12345  # above Linux's pid_max: no such process
-    stale = [f".frame_000003.exr.{dead}.partial.exr", ".frame_000007.partial.exr", f".parameters.exr.{dead}.partial.exr"]
+    stale = [f".frame_000003.exr.{dead_pid}.partial.exr", ".frame_000007.partial.exr",
+             f".parameters.exr.{dead_pid}.partial.exr"]
     live = f".frame_000001.exr.{os.getppid()}.partial.exr"  # a run still in progress keeps its file
     kept = ["notes.txt", ".hidden"]
     for name in stale + [live] + kept:
@@ -119,7 +120,7 @@ def test_stale_temporary_files_are_removed_at_the_next_run(tmp_path):
     names = set(os.listdir(out))
     assert not names & set(stale) and {live, *kept} <= names
     assert len([n for n in names if n.startswith("frame_")]) == 4
-    assert remove_stale_partials(str(out)) == []
+    assert remove_stale_temporaries(str(out)) == []
 
 
 def test_read_errors_name_the_file_the_frame_and_a_reason(tmp_path):

@@ -17,7 +17,8 @@ from nuc_warp import InputError, __version__
 from nuc_warp.cli import main
 from nuc_warp.correct import correct_sequences
 from nuc_warp.io import open_sequence
-from nuc_warp.manifest import checkpoint_name
+from nuc_warp.exr import write_exr
+from nuc_warp.manifest import checkpoint_name, remove_stale_temporaries, write_atomic
 from nuc_warp.simulate import simulate_sequence
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -375,14 +376,39 @@ def test_batch_root_manifest_and_overwrite_of_an_earlier_single_run(tmp_path, ca
     assert capsys.readouterr().out.count("complete already") == 2
 
 
-def test_temporaries_of_a_killed_write_are_removed_at_the_next_run(tmp_path):
+def test_temporaries_of_a_killed_write_are_removed_at_the_next_run(tmp_path, dead_pid):
     path = write_sequence(tmp_path / "s.npy", 6)
     out = tmp_path / "out"
     out.mkdir()
-    for name in (".run.json.4242.tmp", ".nuc-warp-checkpoint-0.npz.4242.tmp", "keep.tmp", ".other.4242.tmp"):
+    # write_atomic's names: ".<name>.<pid>.tmp" (a checkpoint's name starts with a dot itself)
+    stale = [f".run.json.{dead_pid}.tmp", f".{checkpoint_name(0)}.{dead_pid}.tmp"]
+    live = f".run.json.{os.getppid()}.tmp"  # a run still in progress keeps its file
+    link = f".{checkpoint_name(1)}.{dead_pid}.tmp"  # a link of that name: not a temporary file
+    kept = ["keep.tmp", f".other.{dead_pid}.tmp", live, link]
+    for name in stale + kept[:-1]:
         (out / name).write_bytes(b"x")
+    os.symlink(out / "keep.tmp", out / link)
     correct_sequences([open_sequence(path, bits=14)], str(out), device="cpu")
-    assert sorted(n for n in os.listdir(out) if n.endswith(".tmp")) == [".other.4242.tmp", "keep.tmp"]
+    assert sorted(n for n in os.listdir(out) if n.endswith(".tmp")) == sorted(kept)
+
+
+def test_the_writers_temporary_names_are_the_ones_removed(tmp_path, monkeypatch, dead_pid):
+    temporaries, replace = [], os.replace
+
+    def spy(src, dst):
+        temporaries.append(os.path.basename(src))
+        replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", spy)
+    write_atomic(str(tmp_path / "run.json"), lambda f: f.write(b"{}"))
+    write_atomic(str(tmp_path / checkpoint_name(3)), lambda f: f.write(b"x"))
+    write_exr(str(tmp_path / "frame_000000.exr"), np.zeros((2, 3), np.float32))
+    assert len(temporaries) == 3 and all(f".{os.getpid()}." in name for name in temporaries)
+    stale = [name.replace(f".{os.getpid()}.", f".{dead_pid}.") for name in temporaries]  # as a killed run leaves them
+    for name in stale:
+        (tmp_path / name).write_bytes(b"x")
+    assert sorted(remove_stale_temporaries(str(tmp_path))) == sorted(str(tmp_path / name) for name in stale)
+    assert sorted(os.listdir(tmp_path)) == sorted(["run.json", checkpoint_name(3), "frame_000000.exr"])
 
 
 def test_a_resumed_run_can_fail_and_resume_again(tmp_path, monkeypatch):
