@@ -102,6 +102,19 @@ class Case:
         self.device = wp.get_device(device)
         self.shape = (batch, height, width)
 
+    def random_frames(self, rng, frames: int | None = None) -> np.ndarray:
+        """Frames uniform in [0.2, 0.8], float32 (B, H, W) (or (frames, B, H,
+        W)), put on the device as the Warp step's input ``self.frames`` with
+        its output buffer ``self.corrected``; returns them."""
+        y = rng.uniform(0.2, 0.8, self.shape if frames is None else (frames, *self.shape)).astype(np.float32)
+        self.frames = to_device_frames(y, self.device)
+        self.corrected = wp.empty_like(self.frames)
+        return y
+
+    def warp_step(self):
+        """One step of the case's estimator ``self.est`` over ``self.frames``."""
+        self.est.step(self.frames, 0, self.corrected)
+
     def torch_arrays(self, *arrays):
         """``arrays`` as torch tensors on the case's device, copied on the first
         call only (torch_step's state then lives in them)."""
@@ -120,15 +133,10 @@ class LMSCase(Case):
 
     def __init__(self, device, batch, height, width, rng):
         super().__init__(device, batch, height, width, rng)
-        y = rng.uniform(0.2, 0.8, self.shape).astype(np.float32)
+        y = self.random_frames(rng)
         self.est = LMSEstimator(batch, height, width, self.device, step=0.05)
-        self.frames = to_device_frames(y, self.device)
-        self.corrected = wp.empty_like(self.frames)
         self.y, self.g = y, np.ones_like(y)
         self.o = np.zeros_like(y)
-
-    def warp_step(self):
-        self.est.step(self.frames, 0, self.corrected)
 
     def numpy_step(self):
         lms_step_fast(self.y, self.g, self.o, np.float32(0.05))
@@ -173,15 +181,10 @@ class RLSCase(Case):
 
     def __init__(self, device, batch, height, width, rng):
         super().__init__(device, batch, height, width, rng)
-        y = rng.uniform(0.2, 0.8, self.shape).astype(np.float32)
+        y = self.random_frames(rng)
         self.est = RLSEstimator(batch, height, width, self.device, window=5)
-        self.frames = to_device_frames(y, self.device)
-        self.corrected = wp.empty_like(self.frames)
         ones, zeros = np.ones_like(y), np.zeros_like(y)
         self.y, self.state, self.taps = y, (ones, zeros, ones, zeros, ones), filter_taps(5)
-
-    def warp_step(self):
-        self.est.step(self.frames, 0, self.corrected)
 
     def numpy_step(self):
         rls_step(self.y, self.state, self.taps, np.float32(0.995), 1e-9, 1e4, self.est.prior_step)
@@ -242,9 +245,7 @@ class BlockStatsCase(Case):
         super().__init__(device, batch, height, width, rng)
         y = rng.uniform(0.2, 0.8, self.shape).astype(np.float32)
         self.est = StatisticalEstimator(batch, height, width, self.device, block=1 << 30, t_min=0.2, t_max=0.8)
-        chunk = rng.uniform(0.2, 0.8, (self.frames_per_call, *self.shape)).astype(np.float32)
-        self.frames = to_device_frames(chunk, self.device)
-        self.corrected = wp.empty_like(self.frames)
+        self.random_frames(rng, self.frames_per_call)
         self.y = y
         self.np_state = [y.copy(), np.zeros_like(y), np.zeros_like(y), np.ones_like(y), np.zeros_like(y), 1.0]
 
