@@ -84,6 +84,14 @@ def constrain_mean_image(
     constrain_mean_cpp(image_pixels, wp.tid(), gain, offset)
 
 
+@wp.func
+def tile_span(n: int, j: int, image_pixels: int):
+    """Block j's share of image n in both passes: pixels [start, stop) of the
+    image, span = ceil(N / TILES) each, stored from flat index ``base``."""
+    span = (image_pixels + TILES - 1) // TILES
+    return j * span, wp.min((j + 1) * span, image_pixels), n * image_pixels
+
+
 @wp.kernel
 def sum_gain_offset_tiles(
     image_pixels: int,
@@ -95,12 +103,10 @@ def sum_gain_offset_tiles(
     """Pass 1, launch_tiled dim (B, TILES), block_dim BLOCK_DIM: partial
     sums (B*TILES,) of g and o over block j's span of image n."""
     n, j, lane = wp.tid()
-    span = (image_pixels + TILES - 1) // TILES
-    stop = wp.min((j + 1) * span, image_pixels)
-    base = n * image_pixels
+    start, stop, base = tile_span(n, j, image_pixels)
     sum_g = wp.float64(0.0)
     sum_o = wp.float64(0.0)
-    for p in range(j * span + lane, stop, wp.block_dim()):
+    for p in range(start + lane, stop, wp.block_dim()):
         sum_g += wp.float64(gain[base + p])
         sum_o += wp.float64(offset[base + p])
     wp.tile_store(partial_gain, wp.tile_sum(wp.tile(sum_g)), offset=n * TILES + j)
@@ -123,9 +129,7 @@ def constrain_mean_tiles(
     count = wp.float64(image_pixels)
     dg = wp.float32(wp.float64(1.0) - sum_g / count)
     c = wp.float32(sum_o / count)
-    span = (image_pixels + TILES - 1) // TILES
-    stop = wp.min((j + 1) * span, image_pixels)
-    base = n * image_pixels
-    for p in range(j * span + lane, stop, wp.block_dim()):
+    start, stop, base = tile_span(n, j, image_pixels)
+    for p in range(start + lane, stop, wp.block_dim()):
         gain[base + p] = gain[base + p] + dg
         offset[base + p] = offset[base + p] - c
