@@ -1,4 +1,4 @@
-"""The estimator interface shared by LMS, RLS and the statistical algorithm.
+"""The estimator interface shared by LMS, RLS, the statistical algorithm and the Kalman filter.
 
 An estimator holds per-pixel state for a batch of B sequences of H x W frames
 on one Warp device and corrects frames chunk by chunk. Every estimator keeps
