@@ -2,6 +2,7 @@
 
 import os
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -42,7 +43,7 @@ def rng():
 def dead_pid():
     """The pid of a process that has ended (it ran and was waited for), for
     files named after a writer that is no longer running."""
-    proc = subprocess.Popen(["true"])
+    proc = subprocess.Popen([sys.executable, "-c", ""])
     proc.wait()
     with pytest.raises(ProcessLookupError):  # not taken again yet
         os.kill(proc.pid, 0)
