@@ -162,6 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "visible GPU, else per CPU core)")
     where.add_argument("--scheduler", metavar="tcp://HOST:8786",
                        help="one Dask task per sequence on the running cluster of this scheduler")
+    dist.add_argument("--per-task", metavar="N|auto",
+                      help="same-shape sequences per Dask task, corrected as one batch (default auto: 1 on CPU "
+                           "workers; on a GPU up to 4, as many as leave no worker idle)")
     _add_input_options(c)
     _add_common_options(c)
 
@@ -309,6 +312,8 @@ def _run_correct(args) -> int:
     check_method_options(args)
     if args.workers is not None or args.scheduler is not None:
         return _run_correct_distributed(args)
+    if args.per_task is not None:
+        raise InputError("--per-task needs --workers or --scheduler")
     if args.inputs:
         readers = [_open_input(args, p) for p in args.inputs]
     else:
@@ -329,7 +334,7 @@ def _run_correct(args) -> int:
 
 
 def _run_correct_distributed(args) -> int:
-    from .distributed import correct_distributed, parse_workers
+    from .distributed import correct_distributed, parse_per_task, parse_workers
     from .io import display_path
 
     if not args.inputs:
@@ -339,6 +344,7 @@ def _run_correct_distributed(args) -> int:
     result = correct_distributed(
         args.inputs, args.output, open_input=lambda p: _open_input(args, p), input_options=input_options,
         workers=None if args.workers is None else parse_workers(args.workers), scheduler=args.scheduler,
+        per_task=parse_per_task(args.per_task or "auto"),
         method_params=lambda readers: method_parameters(args, _inputs_full_scale(args, readers)),
         progress=not args.quiet, overwrite=args.overwrite, resume=args.resume, method=args.method,
         device=args.device, chunk_frames=args.chunk, pixel_type=args.pixel_type, compression=args.compression,

@@ -283,7 +283,7 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
                       compression: str = "zip", allow_lossy: bool = False, units: str = "counts",
                       overwrite: bool = False, progress: bool = False, writer_threads: int | None = None,
                       use_graphs: bool = True, resume: bool = False,
-                      checkpoint_seconds: float = 5.0) -> CorrectionSummary:
+                      checkpoint_seconds: float = 5.0, folders: list | None = None) -> CorrectionSummary:
     """Correct sequences and write one EXR per frame plus a parameter map.
 
     Args:
@@ -312,6 +312,9 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
             checkpoint (inputs and options must match its run.json); a
             sequence whose run.json says complete is left as it is.
         checkpoint_seconds: run time between two checkpoints (0: every chunk).
+        folders: each sequence's output folder instead of ``outdir/<name>``
+            (a group of a distributed batch): ``outdir`` then holds only the
+            checkpoints and no batch run.json.
 
     Writes, per sequence: ``frame_NNNNNN.exr`` (one channel Y) and
     ``parameters.exr`` (channels gain, offset: the detector a and b in force
@@ -333,7 +336,10 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
     clock = run_manifest.CheckpointClock(checkpoint_seconds)
     device = resolve_device(device)
     method_params = dict(method_params or {})
-    folders = output_folders(readers, outdir)
+    own_folders = folders is None
+    folders = output_folders(readers, outdir) if own_folders else list(folders)
+    if len(folders) != len(readers):
+        raise ValueError(f"{len(readers)} sequences but {len(folders)} folders")
     protected = [f for r in readers for f in r.files]
     real_outputs = {os.path.realpath(fo) for fo in folders + [outdir]}
     for r in readers:  # real paths: a symlink to the input folder is the input folder
@@ -376,7 +382,7 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         r.validate()
     for folder in folders:  # temporary files of a killed earlier run
         remove_stale_partials(folder)
-    batch_root = outdir if len(readers) > 1 else None
+    batch_root = outdir if len(readers) > 1 and own_folders else None
     if batch_root:
         old_root = run_manifest.read_manifest(outdir)
         if old_root is not None and not (overwrite or resume):

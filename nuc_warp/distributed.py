@@ -196,52 +196,162 @@ class _Progress:
         with self.lock:
             self._send()
 
+    def restart(self) -> None:
+        """Count from 0 again (a group's members run again one by one)."""
+        with self.lock:
+            self.done = 0
+            self._send()
+
     def _send(self) -> None:
         self.worker.log_event(self.topic, {"name": self.name, "done": self.done})
 
 
-def correct_one(spec: dict) -> dict:
-    """One task: correct one sequence into its folder with the single-process
-    driver. Returns ``{"summary": SequenceSummary}`` or ``{"error": line}``;
-    a rerun (the marker of this batch is in the folder) resumes."""
+def correct_group(task: dict) -> dict:
+    """One task: correct a group of same-shape sequences (``task["members"]``,
+    each with its input, folder and name) with the single-process driver, as
+    one batch of B launches per frame when B > 1. Returns ``{"results":
+    [{"summary": SequenceSummary} or {"error": line}, per member], "seconds",
+    "device"}``.
+
+    Each member's input is opened and checked first: a bad one fails alone
+    and the group runs without it. When the group run fails (a frame that
+    cannot be read mid-run, a folder in the way), each of its members runs
+    again alone, so only the culprit fails. A rerun (this batch's marker is
+    in the folders) or ``--resume`` continues the group from its checkpoint.
+    """
     from distributed import get_worker
 
-    from .correct import correct_sequences
     from .io import open_sequence
 
     _worker_setup()
-    folder, options = spec["folder"], dict(spec["options"])
-    marker = os.path.join(folder, _MARKER.format(token=spec["token"]))
-    try:
-        os.makedirs(folder, exist_ok=True)
-        for name in os.listdir(folder):  # an earlier batch's, whose worker was stopped (Ctrl-C)
-            if name.startswith(_MARKER.format(token="")) and name != os.path.basename(marker):
-                os.remove(os.path.join(folder, name))
-        has_manifest = os.path.exists(os.path.join(folder, run_manifest.MANIFEST))
-        if os.path.exists(marker) or options["resume"]:  # a rerun, or --resume: continue the folder's run
-            options["resume"] = has_manifest
-            options["overwrite"] = options["overwrite"] and not has_manifest
-        reader = open_sequence(spec["input"], **spec["input_options"])
-        progress = _Progress(get_worker(), spec["topic"], spec["name"]) if spec["progress"] else False
-        with open(marker, "w"):
-            pass
+    options = dict(task["options"])
+    members = task["members"]
+    results = [None] * len(members)
+    ready = []  # (index, reader, marker, rerun)
+    for i, m in enumerate(members):
         try:
-            summary = correct_sequences([reader], folder, progress=progress, **options)
-        finally:  # done or failed (a killed worker runs no finally: its marker stays for the rerun)
-            if progress:
-                progress.flush()
-            os.remove(marker)
-        return {"summary": summary.sequences[0], "seconds": summary.seconds, "device": summary.device}
-    except InputError as exc:
-        return {"error": _one_line(exc)}
-    except OSError as exc:
+            marker, rerun = _claim(m["folder"], task["token"])
+            reader = open_sequence(m["input"], **task["input_options"])
+            reader.validate()
+            reader.validate = _validated  # checked once: correct_sequences need not read it again
+            ready.append((i, reader, marker, rerun))
+        except Exception as exc:  # noqa: BLE001 - one line per member, as the CLI's
+            results[i] = {"error": _error_line(exc)}
+    progress = _Progress(get_worker(), task["topic"], task["key"]) if task["progress"] else False
+    seconds, device = 0.0, "-"
+    try:
+        if len(ready) > 1:
+            names = [r.name for _, r, _, _ in ready]
+            folders = [members[i]["folder"] for i, _, _, _ in ready]
+            group = _group_options(options, folders, names, any(rerun for *_, rerun in ready))
+            if group is not None:
+                try:
+                    summary = _correct([r for _, r, _, _ in ready], folders, group, progress)
+                    for (i, *_), s in zip(ready, summary.sequences):
+                        results[i] = {"summary": s}
+                    return {"results": results, "seconds": summary.seconds, "device": summary.device}
+                except Exception:  # noqa: BLE001 - each member again alone: only the culprit fails
+                    if progress:
+                        progress.restart()
+        for i, reader, _, rerun in ready:  # one member, or the group's members one by one
+            single = _single_options(options, members[i]["folder"], rerun, members)
+            try:
+                summary = _correct([reader], [members[i]["folder"]], single, progress)
+                results[i] = {"summary": summary.sequences[0]}
+                seconds += summary.seconds
+                device = summary.device
+            except Exception as exc:  # noqa: BLE001
+                results[i] = {"error": _error_line(exc)}
+        return {"results": results, "seconds": seconds, "device": device}
+    finally:  # done or failed (a killed worker runs no finally: its markers stay for the rerun)
+        if progress:
+            progress.flush()
+        for _, _, marker, _ in ready:
+            if os.path.exists(marker):
+                os.remove(marker)
+
+
+def _validated(*args, **kwargs) -> None:
+    """A reader's ``validate`` once it has been validated."""
+
+
+def _claim(folder: str, token: str) -> tuple:
+    """Mark ``folder`` as this batch's task's: ``(marker path, rerun)``, rerun
+    when the marker was there already (the worker of an earlier try died).
+    An earlier batch's marker (its worker stopped by Ctrl-C) is removed."""
+    marker = os.path.join(folder, _MARKER.format(token=token))
+    os.makedirs(folder, exist_ok=True)
+    for name in os.listdir(folder):
+        if name.startswith(_MARKER.format(token="")) and name != os.path.basename(marker):
+            os.remove(os.path.join(folder, name))
+    rerun = os.path.exists(marker)
+    with open(marker, "w"):
+        pass
+    return marker, rerun
+
+
+def _recorded_members(folder: str) -> list | None:
+    """The batch members named by ``folder``'s run.json (None: none or unreadable)."""
+    try:
+        old = run_manifest.read_manifest(folder)
+    except InputError:
+        return None
+    if not old or old.get("kind") != "sequence":
+        return None
+    return list((old.get("batch") or {}).get("members") or []) or None
+
+
+def _group_options(options: dict, folders: list, names: list, rerun: bool) -> dict | None:
+    """The options of a group run, resuming where it ran before (a rerun, or
+    --resume with every member's run.json naming this group); None when the
+    members must run one by one (--resume of folders that ran otherwise)."""
+    options = dict(options)
+    if not (rerun or options["resume"]):
+        return options
+    recorded = [_recorded_members(f) for f in folders]
+    if all(r == names for r in recorded):
+        return {**options, "resume": True, "overwrite": False}
+    if all(r is None for r in recorded):
+        return {**options, "resume": False}
+    if all(r in (None, names) for r in recorded):  # this group's start was cut short: start it again
+        return {**options, "resume": False, "overwrite": True}
+    return None
+
+
+def _single_options(options: dict, folder: str, rerun: bool, members: list) -> dict:
+    """The options of one member run alone: ``--resume`` semantics for its
+    folder, and a run.json left by this group's run (which failed) replaced."""
+    options = dict(options)
+    recorded = _recorded_members(folder)
+    if len(members) > 1 and recorded is not None and recorded != [os.path.basename(folder)] \
+            and set(recorded) <= {m["name"] for m in members}:
+        return {**options, "resume": False, "overwrite": True}  # the group's, resumable only as that group
+    if rerun or options["resume"]:
+        has_manifest = recorded is not None
+        options["resume"] = has_manifest
+        options["overwrite"] = options["overwrite"] and not has_manifest
+    return options
+
+
+def _correct(readers: list, folders: list, options: dict, progress):
+    from .correct import correct_sequences
+
+    if len(readers) == 1:
+        return correct_sequences(readers, folders[0], progress=progress, **options)
+    # the group's checkpoint in its first member's folder: each group has its own
+    return correct_sequences(readers, folders[0], folders=folders, progress=progress, **options)
+
+
+def _error_line(exc: BaseException) -> str:
+    if isinstance(exc, InputError):
+        return _one_line(exc)
+    if isinstance(exc, OSError):
         from .cli import _os_error_text
 
-        return {"error": _one_line(_os_error_text(exc), exc)}
-    except MemoryError:
-        return {"error": "out of memory: use a smaller --chunk"}
-    except Exception as exc:  # a bug: one line, like the CLI's
-        return {"error": _one_line(f"internal error: {type(exc).__name__}: {exc}", exc)}
+        return _one_line(_os_error_text(exc), exc)
+    if isinstance(exc, MemoryError):
+        return "out of memory: use a smaller --chunk"
+    return _one_line(f"internal error: {type(exc).__name__}: {exc}", exc)  # a bug: one line, like the CLI's
 
 
 def _one_line(message, exc: BaseException | None = None) -> str:
@@ -282,7 +392,7 @@ class _BatchBar:
 
 
 def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, scheduler: str | None = None,
-                        progress: bool = False, overwrite: bool = False, resume: bool = False,
+                        per_task=1, progress: bool = False, overwrite: bool = False, resume: bool = False,
                         input_options: dict | None = None, method_params=None, **options) -> BatchResult:
     """Correct each input sequence as one Dask task.
 
@@ -296,6 +406,10 @@ def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, 
         workers: a LocalCluster of this many worker processes, or ``auto``
             (one per visible CUDA device, else per CPU core).
         scheduler: the address of a running scheduler instead.
+        per_task: same-shape sequences per task, run as one batch (B
+            sequences per launch), or ``auto``: 1 on CPU workers, on CUDA
+            workers up to GPU_PER_TASK, no more than it takes to give every
+            worker a task. On the CPU the frames do not depend on it.
         method_params: a dict, or ``readers -> dict`` (options in input
             counts need the inputs' full scale).
         options: ``correct_sequences`` keywords (method, device, chunk_frames,
@@ -321,8 +435,10 @@ def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, 
     try:
         client, cluster, n_workers = _start_client(workers, scheduler, base)
         plan.check_workers(client)
+        groups = group_tasks(plan.readers, _per_task(client, per_task, options.get("device")), n_workers,
+                             plan.recorded() if resume else None)
         plan.start()
-        results, seconds = _run_tasks(client, plan, base, dict(input_options or {}), progress)
+        results, seconds = _run_tasks(client, plan, groups, base, dict(input_options or {}), progress)
     finally:
         if client is not None:
             client.close()
@@ -378,6 +494,10 @@ class _Plan:
             if problem:
                 raise InputError(f"{problem} ({address})")
 
+    def recorded(self) -> dict:
+        """Per opened input, the batch members its folder's run.json names."""
+        return {k: _recorded_members(self.folders[k]) for k in self.readers}
+
     def start(self) -> None:
         if self.batch_root:
             if self.overwrite and self.old_root is not None and self.old_root.get("kind") != "batch":
@@ -391,6 +511,17 @@ class _Plan:
     def _write_root(self, status: str) -> None:
         members = [self.readers.get(k, n) for k, n in enumerate(self.named)]
         run_manifest.write_batch_manifest(self.outdir, members, self.folders, status)
+
+
+def _per_task(client, per_task, device):
+    """``per_task`` for ``group_tasks``: N, or for ``auto`` 1 on CPU workers and
+    ``("auto", GPU_PER_TASK)`` when any worker runs its tasks on CUDA."""
+    if per_task != "auto":
+        return per_task
+    if device is not None and str(device).startswith("cpu"):
+        return 1
+    devices = client.run(worker_device, device).values()
+    return ("auto", GPU_PER_TASK) if any(str(d).startswith("cuda") for d in devices) else 1
 
 
 def _start_client(workers, scheduler, options) -> tuple:
@@ -413,9 +544,10 @@ def _start_client(workers, scheduler, options) -> tuple:
     return client, cluster, n_workers
 
 
-def _run_tasks(client, plan, options, input_options, progress) -> tuple:
-    """Submit one task per opened input and collect them as they complete:
-    ``({index: task result}, seconds)``; failed tasks go to ``plan.failures``."""
+def _run_tasks(client, plan, groups, options, input_options, progress) -> tuple:
+    """Submit one task per group of opened inputs and collect them as they
+    complete: ``({index: member result}, seconds)``; failed members go to
+    ``plan.failures``."""
     from distributed import as_completed
 
     token = uuid.uuid4().hex[:12]
@@ -425,23 +557,30 @@ def _run_tasks(client, plan, options, input_options, progress) -> tuple:
     futures, results = {}, {}
     start = time.perf_counter()
     try:
-        for k, reader in sorted(plan.readers.items()):
-            spec = {"input": plan.inputs[k], "input_options": input_options, "folder": plan.folders[k],
-                    "name": reader.name, "token": token, "topic": topic, "progress": progress, "options": options}
-            futures[client.submit(correct_one, spec, key=f"nuc-warp-{reader.name}-{token}", pure=False)] = k
+        for ks in groups:
+            label = plan.readers[ks[0]].name + (f"+{len(ks) - 1}" if len(ks) > 1 else "")
+            task = {"members": [{"input": plan.inputs[k], "folder": plan.folders[k], "name": plan.readers[k].name}
+                                for k in ks],
+                    "input_options": input_options, "token": token, "topic": topic, "key": label,
+                    "progress": progress, "options": options}
+            futures[client.submit(correct_group, task, key=f"nuc-warp-{label}-{token}", pure=False)] = ks
         for future in as_completed(futures, loop=client.loop):
-            k, name = futures[future], plan.readers[futures[future]].name
+            ks = futures[future]
             try:
                 out = future.result()
             except Exception as exc:  # the task's workers died too often (KilledWorker), or it was cancelled
-                out = {"error": _one_line(f"{type(exc).__name__}: {exc}", exc)}
-            if "error" in out:
-                plan.failures.append((k, SequenceFailure(name, plan.folders[k], out["error"])))
-                bar.write(f"{name}: failed: {out['error']}")
-            else:
-                results[k] = out
-                s = out["summary"]
-                bar.write(f"{name}: {s.frames_written}/{s.frames_in} frames done ({out['seconds']:.1f} s)")
+                line = _one_line(f"{type(exc).__name__}: {exc}", exc)
+                out = {"results": [{"error": line} for _ in ks], "seconds": 0.0, "device": "-"}
+            for k, member in zip(ks, out["results"]):
+                name = plan.readers[k].name
+                if "error" in member:
+                    plan.failures.append((k, SequenceFailure(name, plan.folders[k], member["error"])))
+                    bar.write(f"{name}: failed: {member['error']}")
+                else:
+                    results[k] = {**member, "device": out["device"]}
+                    s = member["summary"]
+                    bar.write(f"{name}: {s.frames_written}/{s.frames_in} frames done ({out['seconds']:.1f} s"
+                              f"{f', a task of {len(ks)}' if len(ks) > 1 else ''})")
         seconds = time.perf_counter() - start
         time.sleep(EVENT_INTERVAL_S)  # the last progress events
         client.unsubscribe_topic(topic)
@@ -452,6 +591,72 @@ def _run_tasks(client, plan, options, input_options, progress) -> tuple:
         raise
     finally:
         bar.close()
+
+
+GPU_PER_TASK = 4  # --per-task auto on CUDA workers: sequences per task (per launch) at most
+
+
+def parse_per_task(value: str) -> int | str:
+    """``--per-task``: a positive count or ``auto``."""
+    if value == "auto":
+        return value
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise InputError(f"--per-task must be a positive number or 'auto', got '{value}'")
+    return n
+
+
+def worker_device(device) -> str:
+    """On a worker: the device its tasks run on (``--device`` or its default)."""
+    from .correct import resolve_device
+
+    _worker_setup()
+    try:
+        return str(resolve_device(device))
+    except InputError:
+        return "-"  # not present: the tasks fail with the reason
+
+
+def group_tasks(plan_readers: dict, per_task, workers: int, recorded: dict | None = None) -> list:
+    """The tasks of a batch: lists of input indices, each of one shape.
+
+    ``per_task`` N: the same-shape sequences (in input order) in tasks of at
+    most N, as even as can be; ``("auto", cap)``: at most ``cap`` and no more
+    than it takes to give every worker a task. ``recorded`` (``--resume``):
+    per index, the batch members its run.json names; a recorded group whose
+    members are all here, of one shape and recording the same, runs as that
+    group again (its checkpoint is the group's).
+    """
+    groups, taken = [], set()
+    by_name = {r.name: k for k, r in plan_readers.items()}
+    for k, members in sorted((recorded or {}).items()):
+        if k in taken or not members or len(members) < 2:
+            continue
+        ks = [by_name.get(n) for n in members]
+        if None in ks or taken & set(ks) or len({plan_readers[j].shape for j in ks}) != 1 \
+                or any((recorded or {}).get(j) != members for j in ks):
+            continue
+        groups.append(ks)
+        taken.update(ks)
+    shapes = {}
+    for k in sorted(plan_readers):
+        if k not in taken:
+            shapes.setdefault(plan_readers[k].shape, []).append(k)
+    for ks in shapes.values():
+        if isinstance(per_task, tuple):
+            n = max(1, min(per_task[1], -(-len(ks) // max(1, workers))))
+        else:
+            n = per_task
+        count = -(-len(ks) // n)
+        sizes = [len(ks) // count + (1 if i < len(ks) % count else 0) for i in range(count)]
+        at = 0
+        for size in sizes:
+            groups.append(ks[at:at + size])
+            at += size
+    return sorted(groups)
 
 
 @dataclass

@@ -229,3 +229,134 @@ def test_resume_after_a_stopped_batch(scheduler, inputs, tmp_path, capsys):
     assert not [n for n in os.listdir(out_dir / "a") if n.startswith(".nuc-warp-task")]
     assert_same_outputs(tmp_path / "c_alone", out_dir / "c")
     assert manifest(out_dir)["status"] == "complete"
+
+
+@pytest.fixture(scope="module")
+def same_shape(tmp_path_factory):
+    """Three sequences of one shape (a group of 2 and one alone with --per-task 2) and one of another."""
+    d = tmp_path_factory.mktemp("same_shape")
+    return [write_sequence(d / "p.npy", 24, (12, 16), 5), write_sequence(d / "q.npy", 24, (12, 16), 6),
+            write_sequence(d / "r.npy", 24, (12, 16), 7), write_sequence(d / "s.npy", 16, (10, 14), 8)]
+
+
+@pytest.mark.parametrize("method", [["--method", "lms"], ["--method", "rls"],
+                                    ["--method", "statistical", "--block", "8", "--tmin", "0.2", "--tmax", "0.7"]],
+                         ids=["lms", "rls", "statistical"])
+def test_grouped_tasks_equal_single_process(scheduler, same_shape, tmp_path, capsys, method):
+    """--per-task 2 on the CPU: p and q run as one task (B = 2 per launch), r
+    and s alone; every frame equals the one-process batch's (B = 3) bit for
+    bit, each run.json names its task's group, and --resume keeps the groups."""
+    opts = ["--device", "cpu", "--quiet", "--chunk", "8", *method]
+    assert main(["correct", *same_shape, "-o", str(tmp_path / "one"), *opts]) == 0
+    capsys.readouterr()
+    dask = ["correct", *same_shape, "-o", str(tmp_path / "dask"), "--scheduler", scheduler, *opts]
+    assert main([*dask, "--per-task", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "88 frames in, 88 written" in out
+    for name in "pqrs":
+        assert_same_outputs(tmp_path / "one" / name, tmp_path / "dask" / name)
+    members = {n: manifest(tmp_path / "dask" / n)["batch"]["members"] for n in "pqrs"}
+    assert members == {"p": ["p", "q"], "q": ["p", "q"], "r": ["r"], "s": ["s"]}
+    assert not [n for n in os.listdir(tmp_path / "dask" / "p") if n.startswith(".nuc-warp")]  # no checkpoint left
+    assert main([*dask, "--per-task", "1", "--resume"]) == 0  # the recorded groups, not --per-task, decide
+    out = capsys.readouterr().out
+    assert out.count("(complete already: nothing to do)") == 4, out
+
+
+def test_group_member_fails_alone(scheduler, same_shape, tmp_path, capsys):
+    """One task of four same-shape sequences: a NaN input (found before the
+    group runs) and a folder with a stray frame in the way (found by the group
+    run: its members then run alone) fail; the other two complete."""
+    bad = simulate_sequence(24, 12, 16, seed=9, bits=None).frames
+    bad[5, 3, 4] = np.nan
+    np.save(tmp_path / "nan.npy", bad)
+    (tmp_path / "out" / "r").mkdir(parents=True)
+    (tmp_path / "out" / "r" / "frame_000003.exr").write_text("not ours")
+    opts = ["--device", "cpu", "--quiet", "--chunk", "8"]
+    assert main(["correct", same_shape[0], same_shape[1], "-o", str(tmp_path / "one"), *opts]) == 0
+    capsys.readouterr()
+    args = ["correct", same_shape[0], str(tmp_path / "nan.npy"), same_shape[1], same_shape[2], "-o",
+            str(tmp_path / "out"), "--scheduler", scheduler, "--per-task", "4", *opts]
+    assert main(args) == 2
+    lines = capsys.readouterr().out.splitlines()
+    failed = sorted(line for line in lines if ": failed -> " in line)
+    assert len(failed) == 2, lines
+    assert failed[0].startswith("nan: failed") and "non-finite" in failed[0]
+    assert failed[1].startswith("r: failed") and "frame_000003.exr" in failed[1]
+    assert (tmp_path / "out" / "r" / "frame_000003.exr").read_text() == "not ours"
+    for name in "pq":
+        assert_same_outputs(tmp_path / "one" / name, tmp_path / "out" / name)
+        assert manifest(tmp_path / "out" / name)["batch"]["members"] == [name]  # run again alone
+    assert manifest(tmp_path / "out")["status"] == "incomplete"
+
+
+def test_killed_worker_resumes_group(scheduler, tmp_path, capsys):
+    """SIGKILL the worker running a task of two long sequences after their
+    first checkpoint: the rerun resumes both from the group's checkpoint."""
+    longs = [write_sequence(tmp_path / f"long{k}.npy", 400, (16, 20), 10 + k) for k in range(2)]
+    opts = ["--device", "cpu", "--quiet", "--chunk", "8", "--checkpoint-seconds", "0", "--writer-threads", "1"]
+    assert main(["correct", *longs, "-o", str(tmp_path / "one"), *opts]) == 0
+    capsys.readouterr()
+    killed = []
+
+    def kill_when_checkpointed():
+        client = distributed.Client(scheduler, set_as_default=False)
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                try:
+                    m = manifest(tmp_path / "dask" / "long1")
+                except (OSError, ValueError):
+                    m = None
+                if m and m["status"] == "incomplete" and (m["checkpoint"] or {}).get("frame", 0) >= 32:
+                    busy = [w for w, keys in client.processing().items() if any("long0+1" in str(k) for k in keys)]
+                    if busy:
+                        os.kill(client.run(os.getpid, workers=busy)[busy[0]], signal.SIGKILL)
+                        killed.append(m["checkpoint"])
+                        return
+                time.sleep(0.01)
+        finally:
+            client.close()
+
+    killer = threading.Thread(target=kill_when_checkpointed)
+    killer.start()
+    status = main(["correct", *longs, "-o", str(tmp_path / "dask"), "--scheduler", scheduler, "--per-task", "2",
+                   *opts])
+    killer.join()
+    out = capsys.readouterr().out
+    assert killed, "the worker was not killed mid-task (the sequences finished first?)"
+    assert killed[0]["file"] == os.path.join("..", "long0", ".nuc-warp-checkpoint-0.npz")  # the group's
+    assert status == 0, out
+    for name in ("long0", "long1"):
+        assert f"{name}: 400/400 frames" in out
+        assert_same_outputs(tmp_path / "one" / name, tmp_path / "dask" / name)
+        assert not [n for n in os.listdir(tmp_path / "dask" / name) if n.startswith(".nuc-warp")]
+    assert out.count("(resumed at frame") == 2, out
+
+
+class _Shaped:
+    def __init__(self, name, shape):
+        self.name, self.shape = name, shape
+
+
+def test_group_tasks():
+    """Same-shape sequences in input order, in tasks as even as can be; auto
+    leaves no worker idle; --resume keeps the groups the run.json files name."""
+    readers = {k: _Shaped(n, (24, 12, 16)) for k, n in enumerate("abcdefg")}
+    readers[7] = _Shaped("h", (9, 12, 16))  # another length: another shape
+    assert nuc_dist.group_tasks(readers, 1, 2) == [[k] for k in range(8)]
+    assert nuc_dist.group_tasks(readers, 4, 2) == [[0, 1, 2, 3], [4, 5, 6], [7]]
+    assert nuc_dist.group_tasks(readers, 3, 2) == [[0, 1, 2], [3, 4], [5, 6], [7]]
+    assert nuc_dist.group_tasks(readers, ("auto", 4), 1) == [[0, 1, 2, 3], [4, 5, 6], [7]]
+    assert nuc_dist.group_tasks(readers, ("auto", 4), 4) == [[0, 1], [2, 3], [4, 5], [6], [7]]
+    assert nuc_dist.group_tasks(readers, ("auto", 4), 16) == [[k] for k in range(8)]
+    recorded = {0: ["a"], 1: ["b", "e"], 4: ["b", "e"], 2: ["c", "d"], 3: ["c"], 5: ["f", "x"]}
+    assert nuc_dist.group_tasks(readers, 2, 2, recorded) == [[0, 2], [1, 4], [3, 5], [6], [7]]
+    assert nuc_dist.parse_per_task("auto") == "auto" and nuc_dist.parse_per_task("3") == 3
+    with pytest.raises(nuc_dist.InputError, match="--per-task must be a positive number or 'auto', got '0'"):
+        nuc_dist.parse_per_task("0")
+
+
+def test_per_task_needs_dask(inputs, tmp_path, capsys):
+    assert main(["correct", *inputs, "-o", str(tmp_path / "out"), "--per-task", "2"]) == 2
+    assert "--per-task needs --workers or --scheduler" in capsys.readouterr().err
