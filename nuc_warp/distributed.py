@@ -54,12 +54,13 @@ class BatchResult:
     summary: object  # correct.CorrectionSummary
     failures: list = field(default_factory=list)
     workers: int = 0
+    tasks: int = 0
 
     def lines(self) -> list:
         lines = self.summary.lines()
         failed = [f"{f.name}: failed -> {f.output}: {f.error}" for f in self.failures]
         total = lines.pop()
-        return lines + failed + [f"{total} ({self.workers} Dask worker(s)"
+        return lines + failed + [f"{total} ({self.workers} Dask worker(s), {self.tasks} task(s)"
                                  f"{f'; {len(self.failures)} sequence(s) failed' if self.failures else ''})"]
 
 
@@ -448,7 +449,7 @@ def correct_distributed(inputs: list, outdir: str, *, open_input, workers=None, 
     summary.sequences = [results[k]["summary"] for k in sorted(results)]
     summary.seconds = seconds
     plan.finish()
-    return BatchResult(summary, [f for _, f in sorted(plan.failures, key=lambda kf: kf[0])], n_workers)
+    return BatchResult(summary, [f for _, f in sorted(plan.failures, key=lambda kf: kf[0])], n_workers, len(groups))
 
 
 class _Plan:
