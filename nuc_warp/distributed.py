@@ -228,19 +228,20 @@ def correct_group(task: dict) -> dict:
     options = dict(task["options"])
     members = task["members"]
     results = [None] * len(members)
-    ready = []  # (index, reader, marker, rerun)
-    for i, m in enumerate(members):
-        try:
-            marker, rerun = _claim(m["folder"], task["token"])
-            reader = open_sequence(m["input"], **task["input_options"])
-            reader.validate()
-            reader.validate = _validated  # checked once: correct_sequences need not read it again
-            ready.append((i, reader, marker, rerun))
-        except Exception as exc:  # noqa: BLE001 - one line per member, as the CLI's
-            results[i] = {"error": _error_line(exc)}
+    ready, markers = [], []  # (index, reader, marker, rerun); the markers this task made
     progress = _Progress(get_worker(), task["topic"], task["key"]) if task["progress"] else False
     seconds, device = 0.0, "-"
     try:
+        for i, m in enumerate(members):
+            try:
+                marker, rerun = _claim(m["folder"], task["token"])
+                markers.append(marker)
+                reader = open_sequence(m["input"], **task["input_options"])
+                reader.validate()
+                reader.validate = _validated  # checked once: correct_sequences need not read it again
+                ready.append((i, reader, marker, rerun))
+            except Exception as exc:  # noqa: BLE001 - one line per member, as the CLI's
+                results[i] = {"error": _error_line(exc)}
         if len(ready) > 1:
             names = [r.name for _, r, _, _ in ready]
             folders = [members[i]["folder"] for i, _, _, _ in ready]
@@ -267,7 +268,7 @@ def correct_group(task: dict) -> dict:
     finally:  # done or failed (a killed worker runs no finally: its markers stay for the rerun)
         if progress:
             progress.flush()
-        for _, _, marker, _ in ready:
+        for marker in markers:
             if os.path.exists(marker):
                 os.remove(marker)
 

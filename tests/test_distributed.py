@@ -284,6 +284,8 @@ def test_group_member_fails_alone(scheduler, same_shape, tmp_path, capsys):
     assert failed[0].startswith("nan: failed") and "non-finite" in failed[0]
     assert failed[1].startswith("r: failed") and "frame_000003.exr" in failed[1]
     assert (tmp_path / "out" / "r" / "frame_000003.exr").read_text() == "not ours"
+    for name in ("nan", "r"):
+        assert not [n for n in os.listdir(tmp_path / "out" / name) if n.startswith(".nuc-warp")]  # no marker left
     for name in "pq":
         assert_same_outputs(tmp_path / "one" / name, tmp_path / "out" / name)
         assert manifest(tmp_path / "out" / name)["batch"]["members"] == [name]  # run again alone
