@@ -2,6 +2,7 @@
 
     python bench/distributed.py [--sequences 8] [--size T H W] [--workers 1 2] [--per-task auto]
                                 [--method lms] [--device cpu|cuda:0] [--repeat 3] [--budget S] [--json OUT]
+                                [--kinds pipeline nowrite writer dask] [--tmp DIR]
 
 The inputs: one simulated sequence (uint16, 14 bits), hard-linked (else
 copied) to ``--sequences`` files (``--distinct``: S simulated sequences).
@@ -29,6 +30,8 @@ it matches names the bottleneck. A configuration that fails (or runs past
 ``--timeout``) is recorded with its error and the others go on; ``--budget``
 skips what would start after that many seconds. The JSON (``--json``) is
 rewritten after every run, with the command, CPU, GPU, file system and versions.
+``--tmp /dev/shm`` puts inputs and outputs on tmpfs: the writer alone there
+against on disk separates the encoder from the file system.
 Every run writes a fresh output folder, removed afterwards.
 """
 
@@ -54,6 +57,7 @@ ROOT = os.path.dirname(HERE)
 # this file is named like Dask's package: import that one, not this file
 sys.path[:] = [ROOT] + [p for p in sys.path if os.path.abspath(p or os.curdir) != HERE]
 
+KINDS = ["pipeline", "nowrite", "writer", "dask"]
 SUMMARY = re.compile(r"(\d+) frames in, (\d+) written(?: \(\d+ corrected by this run\))?, ([\d.]+) s")
 
 
@@ -316,8 +320,8 @@ def main() -> None:
     p.add_argument("--bits", type=int, default=14, help="input bits (14: half EXR output)")
     p.add_argument("--chunk", type=int, default=32)
     p.add_argument("--repeat", type=int, default=3)
-    p.add_argument("--parts", nargs="*", default=["nowrite", "writer"], choices=["nowrite", "writer"],
-                   help="the parts alone to time (default both; none: --parts)")
+    p.add_argument("--kinds", nargs="+", default=KINDS, choices=KINDS,
+                   help="what to time (default all): one process, the parts alone, Dask")
     p.add_argument("--distinct", action="store_true", help="simulate every sequence (default: one, linked)")
     p.add_argument("--sim-frames", type=int, default=64,
                    help="frames simulated, repeated to T (default 64: simulating is slow at 512x640)")
@@ -349,17 +353,19 @@ def main() -> None:
         inputs_s = time.perf_counter() - began
         base = [sys.executable, "-m", "nuc_warp", "correct", *args.inputs, "--device", args.device, "--quiet",
                 "--method", args.method, "--bits", str(args.bits), "--chunk", str(args.chunk)]
-        configs = [{"config": "one process", "kind": "pipeline", "workers": 0, "per_task": None,
-                    "run": lambda out: time_cli(base, out, [], args.timeout)}]
-        if "nowrite" in args.parts:
+        configs = []
+        if "pipeline" in args.kinds:
+            configs.append({"config": "one process", "kind": "pipeline", "workers": 0, "per_task": None,
+                            "run": lambda out: time_cli(base, out, [], args.timeout)})
+        if "nowrite" in args.kinds:
             for b in sorted({args.sequences, *(int(v) for v in args.per_task if v != "auto")}, reverse=True):
                 configs.append({"config": f"no write, B={b}", "kind": "no write", "workers": 0, "per_task": b,
                                 "run": lambda out, b=b: time_nowrite(args, b)})
-        if "writer" in args.parts:
+        if "writer" in args.kinds:
             for n in args.workers:
                 configs.append({"config": f"writer alone, {n} proc", "kind": "writer", "workers": n,
                                 "per_task": None, "run": lambda out, n=n: time_writer(args, n, out)})
-        for n in args.workers:
+        for n in args.workers if "dask" in args.kinds else []:
             for v in args.per_task:
                 configs.append({"config": f"--workers {n} --per-task {v}", "kind": "dask", "workers": n,
                                 "per_task": v, "run": lambda out, n=n, v=v: time_cli(
@@ -384,6 +390,8 @@ def main() -> None:
 
         save()
         try:  # kernels compiled (and the cache warm) before anything is timed
+            if set(args.kinds) == {"writer"}:
+                raise Failed("not needed")
             warm = os.path.join(work, "warm.npy")
             np.save(warm, np.load(args.inputs[0], mmap_mode="r")[:2 * args.chunk])
             _run([*base[:4], warm, *base[4 + len(args.inputs):], "-o", os.path.join(work, "warm")], args.timeout)

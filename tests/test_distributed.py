@@ -362,3 +362,23 @@ def test_group_tasks():
 def test_per_task_needs_dask(inputs, tmp_path, capsys):
     assert main(["correct", *inputs, "-o", str(tmp_path / "out"), "--per-task", "2"]) == 2
     assert "--per-task needs --workers or --scheduler" in capsys.readouterr().err
+
+
+def test_per_task_auto():
+    """auto: 1 on CPU workers (asked only when --device does not say), up to
+    GPU_PER_TASK when a worker runs on CUDA."""
+
+    class Client:
+        def __init__(self, devices):
+            self.devices, self.asked = devices, []
+
+        def run(self, fn, device):
+            self.asked.append(device)
+            return {f"w{k}": d for k, d in enumerate(self.devices)}
+
+    cpu, gpu = Client(["cpu", "cpu"]), Client(["cuda:0", "cuda:0"])
+    assert nuc_dist._per_task(cpu, "auto", None) == 1 and cpu.asked == [None]
+    assert nuc_dist._per_task(gpu, "auto", None) == ("auto", nuc_dist.GPU_PER_TASK)
+    assert nuc_dist._per_task(gpu, "auto", "cuda") == ("auto", nuc_dist.GPU_PER_TASK) and gpu.asked[-1] == "cuda"
+    assert nuc_dist._per_task(gpu, "auto", "cpu") == 1 and len(gpu.asked) == 2  # --device cpu: not asked
+    assert nuc_dist._per_task(gpu, 3, None) == 3
