@@ -83,17 +83,17 @@ def _gpus() -> list:
 
 def _file_system(path: str) -> dict:
     """The mount that holds ``path`` (from /proc/mounts) and its free space."""
-    real, best = os.path.realpath(path), ("", "?", "?")
+    real, best = os.path.realpath(path), ("", "?")
     try:
         with open("/proc/mounts") as f:
             for line in f:
-                dev, mnt, fstype = line.split()[:3]
+                _, mnt, fstype = line.split()[:3]
                 if (real == mnt or real.startswith(mnt.rstrip("/") + "/")) and len(mnt) >= len(best[0]):
-                    best = (mnt, fstype, dev)
+                    best = (mnt, fstype)
     except OSError:
         pass
     st = os.statvfs(path)
-    return {"mount": best[0], "type": best[1], "device": best[2],
+    return {"mount": best[0], "type": best[1],
             "free_gib": round(st.f_bavail * st.f_frsize / 2**30, 1)}
 
 
