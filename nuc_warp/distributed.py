@@ -5,6 +5,10 @@
 cluster (``scheduler="tcp://HOST:8786"``). A task runs the single-sequence
 path, ``correct_sequences([reader], OUT/<name>)``, so the folders, manifests
 and frames are those of the single-process run (bit for bit on the CPU).
+With ``per_task`` N > 1 a task takes up to N sequences of one shape and
+corrects them as one batch (B sequences per launch, as the one-process run
+does: a GPU is better used), each still in its own folder with its own
+manifest; its checkpoint lies in its first member's folder.
 
 Faults: a task that raises (a bad input) fails alone, with its one-line
 error in the summary. A worker that dies mid-task has its task rerun by the

@@ -1,7 +1,8 @@
 """Batch correction on Dask (--workers / --scheduler): the frames equal the
 single-process run's bit for bit on the CPU; a killed worker's task is rerun
 and resumes from its checkpoint; a bad input fails alone; a scheduler that is
-not there is a one-line error. One LocalCluster of 2 processes for the module."""
+not there is a one-line error; the same with several same-shape sequences per
+task (--per-task). One LocalCluster of 2 processes for the module."""
 
 import json
 import os
