@@ -315,13 +315,14 @@ def _group_options(options: dict, folders: list, names: list, rerun: bool) -> di
     if not (rerun or options["resume"]):
         return options
     recorded = [_recorded_members(f) for f in folders]
+    present = [os.path.exists(os.path.join(f, run_manifest.MANIFEST)) for f in folders]
     if all(r == names for r in recorded):
         return {**options, "resume": True, "overwrite": False}
-    if all(r is None for r in recorded):
+    if not any(present):
         return {**options, "resume": False}
-    if all(r in (None, names) for r in recorded):  # this group's start was cut short: start it again
+    if all(r == names or not p for r, p in zip(recorded, present)):  # this group's start was cut short
         return {**options, "resume": False, "overwrite": True}
-    return None
+    return None  # folders that ran otherwise: one by one, each says what it finds
 
 
 def _single_options(options: dict, folder: str, rerun: bool, members: list) -> dict:
@@ -333,7 +334,7 @@ def _single_options(options: dict, folder: str, rerun: bool, members: list) -> d
             and set(recorded) <= {m["name"] for m in members}:
         return {**options, "resume": False, "overwrite": True}  # the group's, resumable only as that group
     if rerun or options["resume"]:
-        has_manifest = recorded is not None
+        has_manifest = os.path.exists(os.path.join(folder, run_manifest.MANIFEST))  # an odd one: resume says why
         options["resume"] = has_manifest
         options["overwrite"] = options["overwrite"] and not has_manifest
     return options
