@@ -389,9 +389,9 @@ def main() -> None:
                 os.replace(tmp, args.json)
 
         save()
-        try:  # kernels compiled (and the cache warm) before anything is timed
+        try:  # kernels compiled (and the cache warm) before anything is timed (the writer alone needs none)
             if set(args.kinds) == {"writer"}:
-                raise Failed("not needed")
+                raise Failed("skipped: the writer alone loads no kernels")
             warm = os.path.join(work, "warm.npy")
             np.save(warm, np.load(args.inputs[0], mmap_mode="r")[:2 * args.chunk])
             _run([*base[:4], warm, *base[4 + len(args.inputs):], "-o", os.path.join(work, "warm")], args.timeout)
