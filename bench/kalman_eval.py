@@ -71,14 +71,12 @@ def evaluate(drive, block, regime="slow", blocks=30, height=32, width=40, seed=0
     for name, (p, q, m) in models.items():
         est = KalmanEstimator(1, height, width, device, phi=p, q=q, mean=m, **common)
         out[name] = run(est, frames, burn, ta, tb, height, width)
-        out[name]["phi"] = np.asarray(p).tolist()
+        out[name]["phi"] = np.asarray(p).reshape(2, 2).tolist()  # a fit's is (1, 2, 2): one per image
     return out
 
 
 def timing(device="cpu", height=512, width=640, block=64, blocks=4, repeats=5):
     import warp as wp
-
-    from nuc_warp.kernels import block_stats, kalman as kalman_kernels
 
     rng = np.random.default_rng(0)
     frames = to_device_frames(rng.uniform(0.2, 0.7, (block * blocks, height, width)).astype(np.float32), device)
@@ -101,19 +99,7 @@ def timing(device="cpu", height=512, width=640, block=64, blocks=4, repeats=5):
         ends = []
         for _ in range(repeats):
             t = time.perf_counter()
-            if name == "statistical":
-                wp.launch(block_stats.finish_block, est.num_pixels,
-                          inputs=[float(block), T_MIN, T_MAX, READ_NOISE**2, 1e-3, 0.0, est.shift, est.mean, est.m2],
-                          outputs=[est.detector_gain, est.detector_offset, est.gain, est.offset, est.estimated,
-                                   est.invalid], device=device)
-            else:
-                p, q, m = est.phi, est.q, est.mean_x
-                wp.launch(kalman_kernels.update_kalman_block, est.num_pixels,
-                          inputs=[float(block), T_MIN, T_MAX, READ_NOISE**2, 1e-3, *(float(v) for v in p.ravel()),
-                                  float(q[0, 0]), float(q[0, 1]), float(q[1, 1]), float(m[0]), float(m[1]),
-                                  est.shift, est.mean, est.m2],
-                          outputs=[est.detector_gain, est.detector_offset, est.p_aa, est.p_ab, est.p_bb, est.gain,
-                                   est.offset, est.invalid], device=device)
+            est.launch_block_end(float(block))  # the block-end kernel alone
             wp.synchronize_device(device)
             ends.append(time.perf_counter() - t)
         out[name]["block_end_seconds"] = float(np.median(ends))

@@ -76,8 +76,9 @@ def accumulate_moments(
 @wp.kernel
 def finish_block(
     count: float,
-    t_min: float,
-    t_max: float,
+    image_pixels: int,
+    t_min: wp.array(dtype=wp.float32),
+    t_max: wp.array(dtype=wp.float32),
     noise_var: float,
     min_gain: float,
     smoothing: float,
@@ -95,7 +96,9 @@ def finish_block(
 
     Args:
         count: frames in the block (>= 2).
-        t_min, t_max: irradiance range, normalised units.
+        image_pixels: H*W, pixels per image of the batch.
+        t_min, t_max: irradiance range of each image, normalised units,
+            float32 (B,) (pixel p belongs to image p // image_pixels).
         noise_var: read-noise variance sigma_v^2, normalised units^2.
         min_gain: the smallest a accepted as valid.
         smoothing: s in [0, 1): a <- s*a_previous + (1 - s)*a_block (same for b).
@@ -110,10 +113,13 @@ def finish_block(
             the previous estimate; 0 elsewhere.
     """
     p = wp.tid()
+    image = p // image_pixels
+    lo = t_min[image]
+    hi = t_max[image]
     var = m2[p] / (count - 1.0)
     signal = var - noise_var
-    a_block = wp.sqrt(12.0 * wp.max(signal, 0.0)) / (t_max - t_min)
-    b_block = shift[p] + mean[p] - a_block * 0.5 * (t_min + t_max)
+    a_block = wp.sqrt(12.0 * wp.max(signal, 0.0)) / (hi - lo)
+    b_block = shift[p] + mean[p] - a_block * 0.5 * (lo + hi)
     a = detector_gain[p]
     b = detector_offset[p]
     bad = 1

@@ -25,24 +25,19 @@ wp.set_module_options({"enable_backward": False})
 
 P_FLOOR = 1e-30
 DET_FLOOR = 1e-6
+# columns of the per-image model array of ``update_kalman_block``
+MODEL_SIZE = 9
 
 
 @wp.kernel
 def update_kalman_block(
     count: float,
-    t_min: float,
-    t_max: float,
+    image_pixels: int,
+    t_min: wp.array(dtype=wp.float32),
+    t_max: wp.array(dtype=wp.float32),
     noise_var: float,
     min_gain: float,
-    phi_aa: wp.float64,
-    phi_ab: wp.float64,
-    phi_ba: wp.float64,
-    phi_bb: wp.float64,
-    q_aa: wp.float64,
-    q_ab: wp.float64,
-    q_bb: wp.float64,
-    m_a: wp.float64,
-    m_b: wp.float64,
+    model: wp.array2d(dtype=wp.float64),
     shift: wp.array(dtype=wp.float32),
     mean: wp.array(dtype=wp.float32),
     m2: wp.array(dtype=wp.float32),
@@ -58,9 +53,13 @@ def update_kalman_block(
     """Predict and update one block's estimate; resets the moments. Launch over B*H*W.
 
     Args:
-        count: frames in the block (>= 2); t_min, t_max, noise_var, min_gain:
-            as ``block_stats.finish_block``.
-        phi_*, q_*, m_*: the model, array-wide.
+        count: frames in the block (>= 2); image_pixels, t_min, t_max (per
+            image of the batch), noise_var, min_gain: as
+            ``block_stats.finish_block``.
+        model: the model of each image (array-wide over its pixels), float64
+            (B, MODEL_SIZE): phi_aa, phi_ab, phi_ba, phi_bb, q_aa, q_ab, q_bb,
+            m_a, m_b (``MODEL_SIZE`` columns; pixel i belongs to image
+            i // image_pixels).
         shift, mean, m2: block moments (``block_stats.accumulate_moments``);
             mean and m2 zeroed on return.
         detector_gain, detector_offset: X^ = [a, b], in/out.
@@ -70,6 +69,18 @@ def update_kalman_block(
             pixel keeps the prediction (X-, P-).
     """
     i = wp.tid()
+    image = i // image_pixels
+    phi_aa = model[image, 0]
+    phi_ab = model[image, 1]
+    phi_ba = model[image, 2]
+    phi_bb = model[image, 3]
+    q_aa = model[image, 4]
+    q_ab = model[image, 5]
+    q_bb = model[image, 6]
+    m_a = model[image, 7]
+    m_b = model[image, 8]
+    t_lo = t_min[image]
+    t_hi = t_max[image]
     one = wp.float64(1.0)
     half = wp.float64(0.5)
     n = wp.float64(count)
@@ -90,8 +101,8 @@ def update_kalman_block(
     mc = half * ((u00 * phi_ba + u01 * phi_bb) + (u10 * phi_aa + u11 * phi_ab)) + q_ab
     mb = u10 * phi_ba + u11 * phi_bb + q_bb
     # observation
-    st2 = wp.float64(t_max - t_min) * wp.float64(t_max - t_min) / wp.float64(12.0)
-    tbar = half * (wp.float64(t_min) + wp.float64(t_max))
+    st2 = wp.float64(t_hi - t_lo) * wp.float64(t_hi - t_lo) / wp.float64(12.0)
+    tbar = half * (wp.float64(t_lo) + wp.float64(t_hi))
     nv = wp.float64(noise_var)
     signal = wp.float64(m2[i]) / (n - one) - nv
     ybar = wp.float64(shift[i]) + wp.float64(mean[i])

@@ -194,6 +194,7 @@ class SequenceSummary:
     pixel_type: str = "half"
     pixel_type_reason: str = ""  # why float was chosen by default ("" when given)
     clamped_pixels: int = 0  # half output: pixels clamped to +-HALF_MAX
+    irradiance_range: list | None = None  # statistical, kalman: [Tmin, Tmax] of this sequence (given or estimated)
 
 
 @dataclass
@@ -370,6 +371,8 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
                   for shape, members in groups.items()}
     if method in ("statistical", "kalman"):
         _warn_short_sequences(readers, next(iter(estimators.values())))
+        for shape, members in groups.items():  # its error messages name the sequence
+            estimators[shape].image_names = [readers[k].name for k in members]
     for folder in folders:
         probe_output_folder(folder)
     for r in readers:
@@ -434,10 +437,10 @@ def _start_records(readers, folders, writers, outdir, groups, estimators, method
     for g, (shape, members) in enumerate(groups.items()):
         names = [readers[k].name for k in members]
         plan = []
-        for k in members:
+        for i, k in enumerate(members):
             new = run_manifest.new_manifest(
                 reader=readers[k], folder=folders[k], group=g, members=names, method=method,
-                parameters=estimators[shape].parameters, units=units, pixel_type=writers[k].pixel_type,
+                parameters=estimators[shape].image_parameters(i), units=units, pixel_type=writers[k].pixel_type,
                 compression=writers[k].compression, chunk_frames=chunk_frames, device=device,
                 digits=writers[k].digits)
             old = run_manifest.read_manifest(folders[k])
@@ -465,7 +468,8 @@ def _start_records(readers, folders, writers, outdir, groups, estimators, method
             records.append([SequenceSummary(readers[k].name, folders[k], readers[k].num_frames,
                                             old["frames_written"], old["roughness"]["raw"],
                                             old["roughness"]["corrected"], old.get("invalid_pixels"),
-                                            note="complete already: nothing to do", frames_processed=0)
+                                            note="complete already: nothing to do", frames_processed=0,
+                                            irradiance_range=old.get("irradiance_range"))
                             for k, _, old in plan])
             continue
         restored = None
@@ -543,8 +547,13 @@ def _correct_group(readers, writers, estimator, chunk_frames, units, summary, ba
     estimator.finish()
     gain, offset = estimator.parameter_maps()
     invalid = estimator.invalid_mask()
+    t_min, t_max = getattr(estimator, "t_min", None), getattr(estimator, "t_max", None)
     maps = []
     for b, (r, w) in enumerate(zip(readers, writers)):
+        extra = {}
+        if t_min is not None:  # this sequence's own range (the statistical and Kalman methods)
+            infos[b].irradiance_range = [float(t_min[b]), float(t_max[b])]
+            extra["nucwarp:irradiance_range"] = infos[b].irradiance_range
         planes, channels = [gain[b], offset[b] * scales[b]], ["gain", "offset"]
         if invalid is not None:
             planes.append(invalid[b].astype(np.float32))
@@ -552,7 +561,7 @@ def _correct_group(readers, writers, estimator, chunk_frames, units, summary, ba
             infos[b].invalid_pixels = int(invalid[b].sum())
         maps.append(pool.submit(write_exr, os.path.join(w.folder, "parameters.exr"), np.stack(planes, axis=-1),
                                 pixel_type="float", compression=w.compression, channels=tuple(channels),
-                                attributes={**w.attributes, "nucwarp:frames": num_frames}))
+                                attributes={**w.attributes, "nucwarp:frames": num_frames, **extra}))
         infos[b].roughness_raw = rough_raw[b] / num_frames
         infos[b].roughness_corrected = rough_corr[b] / num_frames
     for f in maps:

@@ -84,6 +84,13 @@ class Estimator:
         """The method's parameters, for metadata and reports."""
         return {}
 
+    def image_parameters(self, image: int) -> dict:
+        """The parameters of image ``image`` of the batch (its sequence's
+        manifest): those of a run of that sequence alone. The statistical and
+        Kalman methods have per-image values (the irradiance range, the
+        self-fitted model); the others share ``parameters``."""
+        return self.parameters
+
     @property
     def kernel(self) -> str:
         """The step's kernel variant, a name of ``variants`` (default: the

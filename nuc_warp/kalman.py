@@ -48,6 +48,31 @@ def check_model(phi, q, mean) -> tuple:
     return phi, q, mean
 
 
+def check_models(phi, q, mean, batch: int) -> tuple:
+    """The model of each image of a batch: phi (B, 2, 2), q (B, 2, 2), mean
+    (B, 2) float64, each ``check_model``-ed. Each argument is one model's
+    (phi 4 numbers, q 3 or 4, mean 2: the same for every image) or B of them
+    (leading axis B)."""
+    def per_image(value, sizes, name):
+        try:
+            array = np.asarray(value, dtype=np.float64)
+        except (ValueError, TypeError):  # ragged: one entry per image, each in its own form
+            array = None
+            if isinstance(value, (list, tuple)) and len(value) == batch:
+                return list(value)
+        if array is not None and array.size in sizes:
+            return [array] * batch
+        if array is not None and batch > 1 and array.size in tuple(batch * k for k in sizes):
+            return list(array.reshape(batch, -1))
+        got = f"{array.size} numbers" if array is not None else f"{len(value)} entries"
+        raise InputError(f"Kalman model: {name} is one model's ({' or '.join(map(str, sizes))} numbers) or one per "
+                         f"sequence ({batch}), got {got}")
+
+    models = [check_model(*m) for m in zip(per_image(phi, (4,), "phi"), per_image(q, (3, 4), "q"),
+                                           per_image(mean, (2,), "mean"))]
+    return tuple(np.stack(v) for v in zip(*models))
+
+
 def diagonal_model(sigma, alpha: float, beta: float) -> tuple:
     """The uncorrelated model of Torres & Hayat: Phi = diag(alpha, beta),
     Q = diag((1 - alpha^2) s_a^2, (1 - beta^2) s_b^2) from the variances in sigma."""
@@ -81,9 +106,12 @@ class KalmanEstimator(StatisticalEstimator):
             min_gain: as ``StatisticalEstimator`` (no smoothing: the filter
             does that).
         phi: (2, 2) transition of X - m per block; q: (2, 2) or (qaa, qab,
-            qbb) the driving covariance; mean: m = (m_a, m_b), array-wide.
-        p0: (2, 2) covariance of the initial state X = m (default: the
-            model's stationary covariance Sigma = Phi Sigma Phi' + Q).
+            qbb) the driving covariance; mean: m = (m_a, m_b), array-wide:
+            one model for every image of the batch, or one per image (a
+            leading axis B: the self-fitted models of ``fit_self_model``).
+        p0: (2, 2) covariance of the initial state X = m, or (B, 2, 2)
+            (default: each model's stationary covariance
+            Sigma = Phi Sigma Phi' + Q).
         model_source: where the model came from (for the run's metadata).
 
     Before the first block the correction uses the prior m. Invalid pixels
@@ -91,6 +119,9 @@ class KalmanEstimator(StatisticalEstimator):
     counted in ``invalid_counts``.
 
     Attributes (beyond ``StatisticalEstimator``'s):
+        phi, q, mean_x: the model of each image, NumPy float64 (B, 2, 2),
+            (B, 2, 2), (B, 2); ``model`` the same on the device, float64
+            (B, MODEL_SIZE) (kernels/kalman.py).
         p_aa, p_ab, p_bb: the filtered covariance P, wp.array float32 (B*H*W,).
     """
 
@@ -104,43 +135,52 @@ class KalmanEstimator(StatisticalEstimator):
                  causal: bool = True, min_gain: float = 1e-3, model_source: str = "given"):
         super().__init__(batch, height, width, device, block=block, t_min=t_min, t_max=t_max, noise_var=noise_var,
                          smoothing=0.0, causal=causal, min_gain=min_gain)
-        self.phi, self.q, self.mean_x = check_model(phi, q, mean)
+        self.phi, self.q, self.mean_x = check_models(phi, q, mean, batch)
         self.model_source = str(model_source)
         if p0 is None:
-            p0 = stationary_model_covariance(self.phi, self.q)
-        p0 = np.asarray(p0, dtype=np.float64).reshape(2, 2)
-        n, dev = self.num_pixels, self.device
-        self.p_aa = wp.full(n, float(p0[0, 0]), dtype=wp.float32, device=dev)
-        self.p_ab = wp.full(n, float(0.5 * (p0[0, 1] + p0[1, 0])), dtype=wp.float32, device=dev)
-        self.p_bb = wp.full(n, float(p0[1, 1]), dtype=wp.float32, device=dev)
-        ma, mb = (float(v) for v in self.mean_x)
-        self.detector_gain.fill_(ma)
-        self.detector_offset.fill_(mb)
-        self.gain.fill_(1.0 / ma)
-        self.offset.fill_(-mb / ma)
+            p0 = np.stack([stationary_model_covariance(f, w) for f, w in zip(self.phi, self.q)])
+        p0 = np.asarray(p0, dtype=np.float64)
+        if p0.size not in (4, 4 * batch):
+            raise InputError(f"Kalman p0 is one (2, 2) covariance or one per sequence ({batch}), got {p0.size} numbers")
+        p0 = np.broadcast_to(p0.reshape(-1, 2, 2), (batch, 2, 2))
+        dev, pixels = self.device, height * width
+
+        def per_pixel(values):  # one value per image -> float32 (B*H*W,)
+            return wp.array(np.repeat(np.asarray(values, dtype=np.float64), pixels).astype(np.float32),
+                            dtype=wp.float32, device=dev)
+
+        self.p_aa = per_pixel(p0[:, 0, 0])
+        self.p_ab = per_pixel(0.5 * (p0[:, 0, 1] + p0[:, 1, 0]))
+        self.p_bb = per_pixel(p0[:, 1, 1])
+        ma, mb = self.mean_x[:, 0], self.mean_x[:, 1]
+        for target, values in ((self.detector_gain, ma), (self.detector_offset, mb), (self.gain, 1.0 / ma),
+                               (self.offset, -mb / ma)):
+            wp.copy(target, per_pixel(values))
+        packed = np.concatenate([self.phi.reshape(batch, 4), self.q[:, [0, 0, 1], [0, 1, 1]], self.mean_x], axis=1)
+        self.model = wp.array(np.ascontiguousarray(packed), dtype=wp.float64, device=dev)
 
     @property
     def parameters(self) -> dict:
-        return {"block": self.block, "t_min": self.t_min, "t_max": self.t_max, "noise_var": self.noise_var,
-                "causal": self.causal, "phi": self.phi.tolist(), "q": self.q.tolist(),
-                "mean": self.mean_x.tolist(), "model": self.model_source}
+        """The batch's parameters: the range and the model are one value
+        where all images share it, else a list of B."""
+        stat = super().parameters
+        return {"block": self.block, "t_min": stat["t_min"], "t_max": stat["t_max"], "noise_var": self.noise_var,
+                "causal": self.causal, "phi": _shared_model(self.phi), "q": _shared_model(self.q),
+                "mean": _shared_model(self.mean_x), "model": self.model_source}
 
-    def _finish_block(self):
-        n = float(self.in_block)
-        if self.t_min is None:
-            self.t_min, self.t_max = self._estimate_range(n)
-        phi, q, m = self.phi, self.q, self.mean_x
+    def image_parameters(self, image: int) -> dict:
+        stat = super().image_parameters(image)
+        return {**self.parameters, "t_min": stat["t_min"], "t_max": stat["t_max"], "phi": self.phi[image].tolist(),
+                "q": self.q[image].tolist(), "mean": self.mean_x[image].tolist()}
+
+    def launch_block_end(self, n: float) -> None:
+        """Predict and update at the end of a block of ``n`` frames (the
+        kernel alone; ``_finish_block`` adds the counts and the observers)."""
         wp.launch(kalman_kernels.update_kalman_block, self.num_pixels,
-                  inputs=[n, self.t_min, self.t_max, self.noise_var, self.min_gain,
-                          float(phi[0, 0]), float(phi[0, 1]), float(phi[1, 0]), float(phi[1, 1]),
-                          float(q[0, 0]), float(q[0, 1]), float(q[1, 1]), float(m[0]), float(m[1]),
-                          self.shift, self.mean, self.m2],
+                  inputs=[n, self.height * self.width, self.range_min, self.range_max, self.noise_var,
+                          self.min_gain, self.model, self.shift, self.mean, self.m2],
                   outputs=[self.detector_gain, self.detector_offset, self.p_aa, self.p_ab, self.p_bb, self.gain,
                            self.offset, self.invalid], device=self.device)
-        self.invalid_counts.append(self.invalid.numpy().reshape(self.batch, -1).sum(axis=1))
-        self.last_block_frames = int(n)
-        self.in_block = 0
-        self._notify()
 
     def covariance(self) -> np.ndarray:
         """P per pixel, float64 (B*H*W, 2, 2)."""
@@ -148,11 +188,18 @@ class KalmanEstimator(StatisticalEstimator):
         return np.stack([np.stack([a, c], -1), np.stack([c, b], -1)], -2)
 
 
+def _shared_model(values):
+    """One model's entry where all images share it, else a list of B."""
+    return values[0].tolist() if all(np.array_equal(v, values[0]) for v in values) else values.tolist()
+
+
 def fit_self_model(chunks, batch, height, width, device=None, *, block=64, t_min=None, t_max=None, noise_var=0.0,
-                   kind="generalized", estimator="eiv") -> dict:
+                   kind="generalized", estimator="eiv", names=None) -> dict:
     """The first pass of ``--model-from self``: the statistical estimator over
-    the sequence, the model fitted to its history (nuc_warp/model.py, default
-    the errors-in-variables estimator) and turned into the filter's model.
+    the sequences, the model of each image of the batch fitted to its own
+    history (nuc_warp/model.py, the array-wide fit over that image's pixels;
+    default the errors-in-variables estimator) and turned into the filter's
+    model. An image's model does not depend on the other images.
 
     Args:
         chunks: iterable of frame chunks, float32 normalised (n, B, H, W) or
@@ -161,33 +208,53 @@ def fit_self_model(chunks, batch, height, width, device=None, *, block=64, t_min
             ``diagonal`` (Torres & Hayat: Phi = diag(alpha, beta),
             Q = diag((1 - alpha^2) s_a^2, (1 - beta^2) s_b^2)).
         estimator: the correlation estimator (``eiv``, ``centered``).
+        names: the images' names, for error messages.
 
     Returns:
-        {"phi", "q", "mean" (NumPy float64), "t_min", "t_max" (the range the
-        pass used, estimated when not given), "blocks", "kind", "estimator",
-        "q_clipped": True where Q's negative eigenvalue was set to 0}.
+        {"phi" (B, 2, 2), "q" (B, 2, 2), "mean" (B, 2), "t_min", "t_max" (B,)
+        (the range each image's pass used, estimated per image when not
+        given), NumPy float64; "blocks", "kind", "estimator", "q_clipped"
+        (B,) bool: True where Q's negative eigenvalue was set to 0}.
 
-    Sigma is the array-average of the pixels' centred R(0) (the estimation
+    Sigma is the image-average of the pixels' centred R(0) (the estimation
     noise removed for eiv); a generalized Q that is not positive
     semi-definite has its negative eigenvalue set to 0.
     """
     from .estimator import to_device_frames
-    from .model import CorrelationAccumulator, StatisticalNoise, fit_model
+    from .model import CorrelationAccumulator, StatisticalNoise
 
     if kind not in MODELS:
         raise InputError(f"--kalman-model must be one of {', '.join(MODELS)}, got '{kind}'")
     est = StatisticalEstimator(batch, height, width, device, block=block, t_min=t_min, t_max=t_max,
                                noise_var=noise_var)
-    acc = CorrelationAccumulator(est.num_pixels, est.device)
-    noise = StatisticalNoise(est)
-    est.observers += [acc.observer, noise.observer]
+    est.image_names = names
+    pixels = height * width
+    accs = [CorrelationAccumulator(pixels, est.device) for _ in range(batch)]
+    noises = [StatisticalNoise(est, image=k) for k in range(batch)]
+
+    def history(sample_index, gain, offset):  # each image's samples to its own accumulator
+        for k, acc in enumerate(accs):
+            acc.add(gain[k * pixels:(k + 1) * pixels], offset[k * pixels:(k + 1) * pixels])
+
+    est.observers += [history] + [noise.observer for noise in noises]
     for chunk in chunks:
         frames = chunk if isinstance(chunk, wp.array) else to_device_frames(np.asarray(chunk, np.float32), est.device)
         est.process(frames)
     est.finish()
-    if acc.count < 3:
+    if accs[0].count < 3:
         raise InputError(f"--model-from self needs at least 3 blocks of the statistical estimator to fit the model, "
-                         f"got {acc.count} (use a smaller --block or give --phi/--q/--mean)")
+                         f"got {accs[0].count} (use a smaller --block or give --phi/--q/--mean)")
+    where = (lambda k: f" of {est.image_name(k)}") if batch > 1 or names else (lambda k: "")
+    fits = [_fit_image(acc, noise, kind, estimator, where(k)) for k, (acc, noise) in enumerate(zip(accs, noises))]
+    phi, q, mean, clipped = (np.stack(v) for v in zip(*fits))
+    return {"phi": phi, "q": q, "mean": mean, "t_min": est.t_min.copy(), "t_max": est.t_max.copy(),
+            "blocks": accs[0].count, "kind": kind, "estimator": estimator, "q_clipped": clipped}
+
+
+def _fit_image(acc, noise, kind, estimator, where) -> tuple:
+    """(phi, q, mean, q_clipped) of one image from its history's accumulators."""
+    from .model import fit_model
+
     fit = fit_model(acc, estimator, noise=noise if estimator == "eiv" else None)
     r0, _, _, _ = acc.correlations(estimator if estimator == "eiv" else "centered", "population")
     if estimator == "eiv":
@@ -206,13 +273,12 @@ def fit_self_model(chunks, batch, height, width, device=None, *, block=64, t_min
         alpha, beta = (float(x) for x in np.asarray(fit["array"]["diagonal"]))
         phi, q = diagonal_model(sigma, alpha, beta)
         if not (abs(alpha) < 1 and abs(beta) < 1):
-            raise InputError(f"the diagonal model fitted to the statistical history is not stable "
+            raise InputError(f"the diagonal model fitted to the statistical history{where} is not stable "
                              f"(alpha {alpha:.4g}, beta {beta:.4g}): give --phi/--q/--mean")
     if np.abs(np.linalg.eigvals(phi)).max() >= 1.0:
-        raise InputError(f"the model fitted to the statistical history is not stable (phi {phi.tolist()}): "
+        raise InputError(f"the model fitted to the statistical history{where} is not stable (phi {phi.tolist()}): "
                          f"give --phi/--q/--mean")
-    return {"phi": phi, "q": q, "mean": np.asarray(fit["centre"], dtype=np.float64), "t_min": est.t_min,
-            "t_max": est.t_max, "blocks": acc.count, "kind": kind, "estimator": estimator, "q_clipped": clipped}
+    return phi, q, np.asarray(fit["centre"], dtype=np.float64), clipped
 
 
 def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 32) -> dict:
@@ -220,8 +286,9 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
     ``mean`` given (all three), ``model_from`` a ``nuc-warp model`` report.json
     (``model_from_report``), or ``model_from="self"``: the first pass
     (``fit_self_model``) over the readers (one batch of the same shape) with
-    ``kalman_model`` generalized or diagonal; its irradiance range is kept
-    for the filter."""
+    ``kalman_model`` generalized or diagonal: one model and irradiance range
+    per reader, each from that sequence alone; its range is kept for the
+    filter."""
     import logging
 
     params = dict(params)
@@ -256,12 +323,14 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
         for parts in zip(*(r.chunks(chunk_frames) for r in readers)):
             yield np.stack([h for _, h in parts], axis=1)
 
+    names = [r.name for r in readers]
     fit = fit_self_model(chunks(), len(readers), height, width, device, block=params.get("block", 64),
                          t_min=params.get("t_min"), t_max=params.get("t_max"),
-                         noise_var=params.get("noise_var", 0.0), kind=kind)
-    logging.getLogger(__name__).info("kalman model (%s, eiv fit of %d statistical blocks): phi %s, q %s, mean %s",
-                                     kind, fit["blocks"], fit["phi"].tolist(), fit["q"].tolist(),
-                                     fit["mean"].tolist())
+                         noise_var=params.get("noise_var", 0.0), kind=kind, names=names)
+    for k, name in enumerate(names):
+        logging.getLogger(__name__).info("%s: kalman model (%s, eiv fit of %d statistical blocks): phi %s, q %s, "
+                                         "mean %s", name, kind, fit["blocks"], fit["phi"][k].tolist(),
+                                         fit["q"][k].tolist(), fit["mean"][k].tolist())
     return {**params, "phi": fit["phi"], "q": fit["q"], "mean": fit["mean"], "t_min": fit["t_min"],
             "t_max": fit["t_max"], "model_source": f"self ({kind}, eiv)"}
 

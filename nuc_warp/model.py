@@ -212,21 +212,29 @@ class StatisticalNoise:
     Args:
         estimator: a ``StatisticalEstimator`` without smoothing (smoothing
             blends blocks, so the noise is no longer white across blocks).
+        image: accumulate that image of the batch only (its H*W pixels);
+            None: every pixel of the batch. Each image's noise uses its own
+            irradiance range.
     """
 
-    def __init__(self, estimator):
+    def __init__(self, estimator, image: int | None = None):
         if estimator.method != "statistical" or estimator.smoothing:
             raise InputError("the estimation-noise covariance is known for the statistical method without "
                              "--smoothing only")
         self.estimator = estimator
+        self.images = range(estimator.batch) if image is None else [int(image)]
         self.count = 0
-        self.sum = wp.zeros(estimator.num_pixels, dtype=wp.mat22d, device=estimator.device)
+        pixels = estimator.height * estimator.width
+        self.sum = wp.zeros(pixels * len(self.images), dtype=wp.mat22d, device=estimator.device)
 
     def observer(self, sample_index, gain, offset) -> None:
         est = self.estimator
-        wp.launch(correlation_kernels.accumulate_statistical_noise, est.num_pixels,
-                  inputs=[gain, float(est.last_block_frames), est.t_min, est.t_max, est.noise_var],
-                  outputs=[self.sum], device=est.device)
+        pixels = est.height * est.width
+        for k, image in enumerate(self.images):  # one launch per image: its own range
+            wp.launch(correlation_kernels.accumulate_statistical_noise, pixels,
+                      inputs=[gain[image * pixels:(image + 1) * pixels], float(est.last_block_frames),
+                              float(est.t_min[image]), float(est.t_max[image]), est.noise_var],
+                      outputs=[self.sum[k * pixels:(k + 1) * pixels]], device=est.device)
         self.count += 1
 
     def mean(self) -> np.ndarray:
@@ -407,7 +415,8 @@ def run_model(reader, *, methods=METHODS, estimator: str = "centered", centre: s
                              f"(use more frames, a smaller --sample-every or --block)")
         used[m] = estimator if estimator != "eiv" or m in noises else "centered"
         fits[m] = fit_model(accumulators[m], used[m], centre, noise=noises.get(m))
-    ranges = {m: (est.t_min, est.t_max) for m, est in estimators.items() if m in ("statistical", "kalman")}
+    ranges = {m: (float(est.t_min[0]), float(est.t_max[0])) for m, est in estimators.items()
+              if m in ("statistical", "kalman")}
 
     # pass 2: a priori prediction error with the fitted array-level Phi
     estimators = {m: build(m) for m in methods}

@@ -148,6 +148,24 @@ def block_estimate(frames, t_min, t_max, noise_var=0.0):
     return a, mean - a * 0.5 * (t_min + t_max), var > noise_var
 
 
+def estimate_range(frames, noise_var=0.0):
+    """(t_min, t_max) float64 (B,) of each image from its first block
+    (L, B, H, W), the statistical method's rule, in float64: over the pixels
+    whose unbiased variance exceeds sigma_v^2, the centre is the mean of their
+    block means and the width sqrt(12 median(s^2 - sigma_v^2))."""
+    f = np.asarray(frames, dtype=np.float64)
+    f = f.reshape(f.shape[0], f.shape[1], -1)
+    signal = f.var(axis=0, ddof=1) - noise_var
+    mean = f.mean(axis=0)
+    t_min, t_max = [], []
+    for s, m in zip(signal, mean):
+        live = s > 0
+        width, centre = np.sqrt(12.0 * np.median(s[live])), m[live].mean()
+        t_min.append(centre - 0.5 * width)
+        t_max.append(centre + 0.5 * width)
+    return np.array(t_min), np.array(t_max)
+
+
 def mean_constraint(gain, offset):
     """The mean constraint (kernels/constraint.py) of (B, H, W) float32 g, o:
     per image g + (1 - m) and o - c with m, c the float64 means of g and o.

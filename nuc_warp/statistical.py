@@ -47,13 +47,16 @@ class StatisticalEstimator(Estimator):
         batch, height, width, device: see ``Estimator``; the parameters are
             sampled once per block, when it ends.
         block: L, frames per block (>= 2).
-        t_min, t_max: the irradiance range in normalised units. If either is
-            None, both are estimated from the first block assuming the array's
-            average detector is the identity (mean a = 1, mean b = 0):
-            (Tmin + Tmax)/2 = mean over pixels of the block means, and
-            Tmax - Tmin = sqrt(12 * (median over pixels of s^2 - sigma_v^2)).
-            The correction then equalises every pixel to the array's average
-            response.
+        t_min, t_max: the irradiance range in normalised units: one value for
+            every image of the batch, or a sequence of B values (one per
+            image). If either is None, both are estimated per image from its
+            own first block, assuming the image's average detector is the
+            identity (mean a = 1, mean b = 0): (Tmin + Tmax)/2 = mean over
+            its pixels of the block means, and Tmax - Tmin = sqrt(12 *
+            (median over its pixels of s^2 - sigma_v^2)), over the pixels
+            whose s^2 exceeds sigma_v^2. The correction then equalises every
+            pixel to its array's average response, and a sequence's result
+            does not depend on the others of its batch.
         noise_var: sigma_v^2 in normalised units^2 (default 0; measure it on a
             flat-field sequence with ``temporal_noise_variance``).
         smoothing: s in [0, 1): each block's estimate is blended with the
@@ -69,6 +72,12 @@ class StatisticalEstimator(Estimator):
     in ``invalid_counts``; their corrected output stays finite.
 
     Attributes:
+        t_min, t_max: the range of each image, NumPy float64 (B,); None
+            until the first block ends when estimated.
+        range_min, range_max: the same as wp.array float32 (B,) on the
+            device, read by the block-end kernel.
+        image_names: names of the batch's images for error messages (the
+            driver sets them; default "image k of the batch").
         gain, offset: correction g = 1/a, o = -b/a, wp.array float32 (B*H*W,).
         detector_gain, detector_offset: a, b, wp.array float32 (B*H*W,).
         invalid: wp.array int32 (B*H*W,), 1 where the last block was invalid.
@@ -83,7 +92,9 @@ class StatisticalEstimator(Estimator):
     kernel_modules = Estimator.kernel_modules + (block_kernels,)
     state_arrays = ("gain", "offset", "detector_gain", "detector_offset", "shift", "mean", "m2", "estimated",
                     "invalid")
-    state_scalars = ("frames_seen", "samples", "in_block", "t_min", "t_max")
+    state_scalars = ("frames_seen", "samples", "in_block")
+    # the per-image range (host float64 (B,) or None), saved beside the scalars
+    range_state = ("t_min", "t_max")
 
     def __init__(self, batch, height, width, device=None, *, block: int = 64, t_min: float | None = None,
                  t_max: float | None = None, noise_var: float = 0.0, smoothing: float = 0.0, causal: bool = True,
@@ -94,16 +105,18 @@ class StatisticalEstimator(Estimator):
             raise InputError(f"block length must be >= 2 frames, got {block}")
         if (t_min is None) != (t_max is None):
             raise InputError("give both --tmin and --tmax, or neither (estimated from the data)")
-        if t_min is not None and not t_max > t_min:
-            raise InputError(f"tmax must be > tmin, got tmin={t_min} tmax={t_max}")
         if not noise_var >= 0:
             raise InputError(f"noise variance must be >= 0, got {noise_var}")
         if not 0 <= smoothing < 1:
             raise InputError(f"smoothing must be in [0, 1), got {smoothing}")
         self.block = int(block)
-        self.t_min = None if t_min is None else float(t_min)
-        self.t_max = None if t_max is None else float(t_max)
         self.estimate_range = t_min is None
+        self.image_names = None
+        self.range_min = wp.zeros(batch, dtype=wp.float32, device=self.device)
+        self.range_max = wp.zeros(batch, dtype=wp.float32, device=self.device)
+        self.t_min = self.t_max = None
+        if t_min is not None:
+            self.set_range(t_min, t_max)
         self.noise_var, self.smoothing = float(noise_var), float(smoothing)
         self.causal, self.min_gain = bool(causal), float(min_gain)
         n, dev = self.num_pixels, self.device
@@ -123,8 +136,35 @@ class StatisticalEstimator(Estimator):
 
     @property
     def parameters(self) -> dict:
-        return {"block": self.block, "t_min": self.t_min, "t_max": self.t_max, "noise_var": self.noise_var,
-                "smoothing": self.smoothing, "causal": self.causal}
+        """The parameters of the batch: a per-image value (the range) is one
+        number where all images share it, else a list of B."""
+        return {"block": self.block, "t_min": _shared(self.t_min), "t_max": _shared(self.t_max),
+                "noise_var": self.noise_var, "smoothing": self.smoothing, "causal": self.causal}
+
+    def image_parameters(self, image: int) -> dict:
+        """The parameters of image ``image`` of the batch (the manifest of its
+        sequence): those of a run of that sequence alone."""
+        return {**self.parameters, "t_min": _at(self.t_min, image), "t_max": _at(self.t_max, image)}
+
+    def image_name(self, image: int) -> str:
+        return self.image_names[image] if self.image_names else f"image {image} of the batch"
+
+    def set_range(self, t_min, t_max) -> None:
+        """Set the irradiance range: one value for every image or B values
+        (host float64 ``t_min``/``t_max`` and the device ``range_min``/``range_max``)."""
+        lo, hi = (np.broadcast_to(np.asarray(v, dtype=np.float64).reshape(-1), (self.batch,)).copy()
+                  if np.size(v) in (1, self.batch) else None for v in (t_min, t_max))
+        if lo is None or hi is None:
+            raise InputError(f"the irradiance range is one value or one per sequence ({self.batch}), got "
+                             f"{np.size(t_min)} and {np.size(t_max)}")
+        bad = np.flatnonzero(~(hi > lo))
+        if bad.size:
+            k = int(bad[0])
+            where = f" ({self.image_name(k)})" if np.size(t_min) > 1 else ""
+            raise InputError(f"tmax must be > tmin, got tmin={lo[k]:g} tmax={hi[k]:g}{where}")
+        self.t_min, self.t_max = lo, hi
+        for target, values in ((self.range_min, lo), (self.range_max, hi)):  # in place: launches keep their arrays
+            wp.copy(target, wp.array(values.astype(np.float32), dtype=wp.float32, device=self.device))
 
     @property
     def lookahead(self) -> int:
@@ -190,27 +230,60 @@ class StatisticalEstimator(Estimator):
     def _finish_block(self):
         n = float(self.in_block)
         if self.t_min is None:
-            self.t_min, self.t_max = self._estimate_range(n)
-        wp.launch(block_kernels.finish_block, self.num_pixels,
-                  inputs=[n, self.t_min, self.t_max, self.noise_var, self.min_gain, self.smoothing, self.shift,
-                          self.mean, self.m2],
-                  outputs=[self.detector_gain, self.detector_offset, self.gain, self.offset, self.estimated,
-                           self.invalid], device=self.device)
+            self.set_range(*self._estimate_range(n))
+        self.launch_block_end(n)
         self.invalid_counts.append(self.invalid.numpy().reshape(self.batch, -1).sum(axis=1))
         self.last_block_frames = int(n)  # L of the sample being notified (the last block may be shorter)
         self.in_block = 0
         self._notify()
 
+    def launch_block_end(self, n: float) -> None:
+        """The block-end kernel on the moments of ``n`` frames (no host work:
+        ``_finish_block`` adds the counts and the observers)."""
+        wp.launch(block_kernels.finish_block, self.num_pixels,
+                  inputs=[n, self.height * self.width, self.range_min, self.range_max, self.noise_var,
+                          self.min_gain, self.smoothing, self.shift, self.mean, self.m2],
+                  outputs=[self.detector_gain, self.detector_offset, self.gain, self.offset, self.estimated,
+                           self.invalid], device=self.device)
+
     def _estimate_range(self, n: float) -> tuple:
-        mean = self.shift.numpy().astype(np.float64) + self.mean.numpy()
-        signal = self.m2.numpy().astype(np.float64) / (n - 1.0) - self.noise_var
-        live = signal > 0
-        if not live.any():
-            raise InputError("cannot estimate Tmin/Tmax: no pixel varies above the noise in the first block; "
-                             "give --tmin and --tmax")
-        width = float(np.sqrt(12.0 * np.median(signal[live])))
-        center = float(mean[live].mean())
-        return center - 0.5 * width, center + 0.5 * width
+        """(t_min, t_max) of each image, float64 (B,), from its own moments of
+        the first block (one host read of the moments, at that block only)."""
+        shape = (self.batch, self.height * self.width)
+        mean = (self.shift.numpy().astype(np.float64) + self.mean.numpy()).reshape(shape)
+        signal = (self.m2.numpy().astype(np.float64) / (n - 1.0) - self.noise_var).reshape(shape)
+        t_min, t_max = np.empty(self.batch), np.empty(self.batch)
+        for k in range(self.batch):
+            live = signal[k] > 0
+            if not live.any():
+                what = f" of {self.image_name(k)}" if self.batch > 1 or self.image_names else ""
+                raise InputError(f"cannot estimate Tmin/Tmax{what}: no pixel varies above the noise in the first "
+                                 "block; give --tmin and --tmax")
+            width = float(np.sqrt(12.0 * np.median(signal[k][live])))
+            center = float(mean[k][live].mean())
+            t_min[k], t_max[k] = center - 0.5 * width, center + 0.5 * width
+        return t_min, t_max
+
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        state.update({name: None if getattr(self, name) is None else getattr(self, name).copy()
+                      for name in self.range_state})
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a ``state_dict``. The range is B values, or one (the
+        checkpoint of an earlier version, whose batch shared one range: a
+        resumed run goes on with it), or None (not estimated yet)."""
+        super().load_state_dict(state)
+        for name in self.range_state:
+            if name not in state:
+                raise InputError(f"saved state has no '{name}'")
+        if state["t_min"] is None or state["t_max"] is None:
+            if not self.estimate_range:
+                raise InputError("saved state has no irradiance range, this run gives --tmin/--tmax")
+            self.t_min = self.t_max = None
+        else:
+            self.set_range(state["t_min"], state["t_max"])
 
     def detector_parameters(self) -> tuple:
         return self.detector_gain, self.detector_offset
@@ -218,6 +291,18 @@ class StatisticalEstimator(Estimator):
     def invalid_mask(self) -> np.ndarray:
         """(B, H, W) uint8, 1 where the last block gave no valid gain."""
         return self.invalid.numpy().reshape(self.batch, self.height, self.width).astype(np.uint8)
+
+
+def _shared(values):
+    """One number where all of ``values`` agree (or None), else a list."""
+    if values is None:
+        return None
+    values = [float(v) for v in np.ravel(values)]
+    return values[0] if all(v == values[0] for v in values) else values
+
+
+def _at(values, image):
+    return None if values is None else float(np.ravel(values)[image])
 
 
 def temporal_noise_variance(frames, chunk_frames: int = 64) -> float:

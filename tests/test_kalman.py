@@ -142,7 +142,7 @@ def test_slow_drift_generalized_beats_diagonal_beats_statistical():
             assert fit["blocks"] == 30 and fit["estimator"] == "eiv"
             est = KalmanEstimator(1, 32, 40, "cpu", phi=fit["phi"], q=fit["q"], mean=fit["mean"], **common)
             if name == "generalized":
-                np.testing.assert_allclose(fit["phi"], PHI, atol=0.03)
+                np.testing.assert_allclose(fit["phi"][0], PHI, atol=0.03)  # one model per image
         history = collect_history(est)
         est.process(to_device_frames(frames, "cpu"))
         a = np.array([h[0].ravel() for h in history])[5:]
@@ -176,7 +176,7 @@ def test_cli_kalman_model_from_self_end_to_end(tmp_path, capsys):
     common = dict(block=50, t_min=T_MIN, t_max=T_MAX, noise_var=NOISE**2)
     fit = fit_self_model([frames], 1, 16, 20, "cpu", **common)
     # (the reader normalises in float64: the moments differ in the last float32 bits)
-    np.testing.assert_allclose(run["parameters"]["phi"], fit["phi"], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(run["parameters"]["phi"], fit["phi"][0], rtol=0, atol=1e-5)
     est = KalmanEstimator(1, 16, 20, "cpu", phi=fit["phi"], q=fit["q"], mean=fit["mean"], **common)
     est.process(to_device_frames(frames, "cpu"))
     np.testing.assert_allclose(gain, est.parameter_maps()[0][0], rtol=0, atol=1e-5)
@@ -196,8 +196,8 @@ def test_cli_kalman_model_from_self_end_to_end(tmp_path, capsys):
                             report, "--overwrite"]) == 0
     params = json.loads((out / "run.json").read_text())["parameters"]
     assert params["model"] == f"{report} (statistical, generalized)" and params["t_min"] == T_MIN
-    np.testing.assert_allclose(params["phi"], fit["phi"], rtol=0, atol=1e-5)
-    np.testing.assert_allclose(params["q"], fit["q"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(params["phi"], fit["phi"][0], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(params["q"], fit["q"][0], rtol=0, atol=1e-6)
     assert main(argv + ["--model-from", report, "--kalman-model", "diagonal", "--overwrite"]) == 0
     params = json.loads((out / "run.json").read_text())["parameters"]
     assert params["phi"][0][1] == params["phi"][1][0] == 0.0
