@@ -229,3 +229,19 @@ def test_resume_after_a_stopped_batch(scheduler, inputs, tmp_path, capsys):
     assert not [n for n in os.listdir(out_dir / "a") if n.startswith(".nuc-warp-task")]
     assert_same_outputs(tmp_path / "c_alone", out_dir / "c")
     assert manifest(out_dir)["status"] == "complete"
+
+
+@pytest.mark.parametrize("method", [["--method", "statistical", "--block", "8"],
+                                    ["--method", "kalman", "--block", "6"]])
+def test_estimated_range_and_model_equal_single_process(scheduler, inputs, tmp_path, capsys, method):
+    # no --tmin/--tmax (nor a Kalman model): each sequence's own range and model, on Dask (one task per
+    # sequence) as in the one-process batch of a and b
+    opts = ["--device", "cpu", "--quiet", "--chunk", "8", *method]
+    assert main(["correct", *inputs[:2], "-o", str(tmp_path / "one"), *opts]) == 0
+    assert main(["correct", *inputs[:2], "-o", str(tmp_path / "dask"), "--scheduler", scheduler, *opts]) == 0
+    capsys.readouterr()
+    for name in ("a", "b"):
+        assert_same_outputs(tmp_path / "one" / name, tmp_path / "dask" / name)
+        assert manifest(tmp_path / "one" / name)["irradiance_range"] == \
+            manifest(tmp_path / "dask" / name)["irradiance_range"]
+    assert manifest(tmp_path / "one" / "a")["irradiance_range"] != manifest(tmp_path / "one" / "b")["irradiance_range"]
