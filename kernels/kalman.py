@@ -1,6 +1,7 @@
 """Kalman filter of the detector parameters X = [a, b] over blocks (issue 11).
 
-Model per pixel: X_k - m = Phi (X_{k-1} - m) + w_k, Cov w = Q. Observation of
+Model per pixel (Phi, Q, m and the irradiance range are those of the pixel's
+image of the batch): X_k - m = Phi (X_{k-1} - m) + w_k, Cov w = Q. Observation of
 block k (L frames, mean ybar and unbiased variance s^2 from the statistical
 method's block moments, kernels/block_stats.py):
 
