@@ -383,3 +383,19 @@ def test_per_task_auto():
     assert nuc_dist._per_task(gpu, "auto", "cuda") == ("auto", nuc_dist.GPU_PER_TASK) and gpu.asked[-1] == "cuda"
     assert nuc_dist._per_task(gpu, "auto", "cpu") == 1 and len(gpu.asked) == 2  # --device cpu: not asked
     assert nuc_dist._per_task(gpu, 3, None) == 3
+
+
+@pytest.mark.parametrize("method", [["--method", "statistical", "--block", "8"],
+                                    ["--method", "kalman", "--block", "6"]])
+def test_estimated_range_and_model_equal_single_process(scheduler, inputs, tmp_path, capsys, method):
+    # no --tmin/--tmax (nor a Kalman model): each sequence's own range and model, on Dask (one task per
+    # sequence) as in the one-process batch of a and b
+    opts = ["--device", "cpu", "--quiet", "--chunk", "8", *method]
+    assert main(["correct", *inputs[:2], "-o", str(tmp_path / "one"), *opts]) == 0
+    assert main(["correct", *inputs[:2], "-o", str(tmp_path / "dask"), "--scheduler", scheduler, *opts]) == 0
+    capsys.readouterr()
+    for name in ("a", "b"):
+        assert_same_outputs(tmp_path / "one" / name, tmp_path / "dask" / name)
+        assert manifest(tmp_path / "one" / name)["irradiance_range"] == \
+            manifest(tmp_path / "dask" / name)["irradiance_range"]
+    assert manifest(tmp_path / "one" / "a")["irradiance_range"] != manifest(tmp_path / "one" / "b")["irradiance_range"]
