@@ -279,3 +279,43 @@ def accumulate_moments_x4(
     % 4 == 0 (nuc_warp.variants.strips_fit)."""
     accumulate_x4_cpp(frames, frame_offset, num_frames, count, gain, offset, write_corrected, wp.tid(), shift, mean,
                       m2, corrected)
+
+
+@wp.kernel
+def count_invalid(
+    invalid: wp.array(dtype=wp.int32),
+    image_pixels: int,
+    slot: int,
+    counts: wp.array(dtype=wp.int32),
+):
+    """Add each image's invalid pixels of a finished block to its count, on
+    the device (no host round trip at a block end). Launch over B*H*W.
+
+    Args:
+        invalid: int32 (B*H*W,), 1 where the block gave no valid estimate.
+        image_pixels: H*W.
+        slot: index in ``counts`` of the block's first image (block * B).
+        counts: int32, zero before the block's launch; counts[slot + image]
+            += invalid pixels of the image. Only invalid pixels add (few:
+            dead, saturated or static ones), so the atomics rarely collide.
+    """
+    p = wp.tid()
+    if invalid[p] != 0:
+        wp.atomic_add(counts, slot + p // image_pixels, 1)
+
+
+@wp.kernel
+def count_invalid_image(
+    invalid: wp.array(dtype=wp.int32),
+    image_pixels: int,
+    slot: int,
+    counts: wp.array(dtype=wp.int32),
+):
+    """``count_invalid`` with one thread per image (a loop over its pixels);
+    launch over B, on the CPU."""
+    image = wp.tid()
+    base = image * image_pixels
+    total = int(0)
+    for p in range(image_pixels):
+        total += invalid[base + p]
+    counts[slot + image] = counts[slot + image] + total

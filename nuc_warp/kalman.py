@@ -137,7 +137,7 @@ class KalmanEstimator(StatisticalEstimator):
                           self.shift, self.mean, self.m2],
                   outputs=[self.detector_gain, self.detector_offset, self.p_aa, self.p_ab, self.p_bb, self.gain,
                            self.offset, self.invalid], device=self.device)
-        self.invalid_counts.append(self.invalid.numpy().reshape(self.batch, -1).sum(axis=1))
+        self._count_invalid()
         self.last_block_frames = int(n)
         self.in_block = 0
         self._notify()

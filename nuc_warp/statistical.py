@@ -28,6 +28,10 @@ def _launch_pixels(est, inputs, outputs):
     wp.launch(block_kernels.accumulate_moments, est.num_pixels, inputs=inputs, outputs=outputs, device=est.device)
 
 
+# Blocks of invalid counts the device buffer holds at first (doubled when full).
+INVALID_SLOTS = 256
+
+
 # The variants in order of preference (nuc_warp/variants.py has the rule):
 # ``image`` on the CPU (one thread per image, vectorised C++ loops); on CUDA
 # ``x4`` (4 pixels per thread, 16-byte loads) when B*H*W % 4 == 0, else (and
@@ -72,7 +76,10 @@ class StatisticalEstimator(Estimator):
         gain, offset: correction g = 1/a, o = -b/a, wp.array float32 (B*H*W,).
         detector_gain, detector_offset: a, b, wp.array float32 (B*H*W,).
         invalid: wp.array int32 (B*H*W,), 1 where the last block was invalid.
-        invalid_counts: invalid pixels of each finished block, per sequence.
+        invalid_counts: invalid pixels of each finished block, per sequence: a
+            list with an int64 (B,) array per block. Counted on the device at
+            each block end (no host round trip, so a CUDA graph may capture
+            one) and read to the host only when this is read.
         kernel: the accumulation's variant, a name of ``KERNELS`` (default:
             its choice for the device and B*H*W); tests and bench/ set it to
             compare variants.
@@ -116,7 +123,10 @@ class StatisticalEstimator(Estimator):
         self.m2 = wp.zeros(n, dtype=wp.float32, device=dev)
         self.estimated = wp.zeros(n, dtype=wp.int32, device=dev)
         self.invalid = wp.zeros(n, dtype=wp.int32, device=dev)
-        self.invalid_counts = []
+        # invalid pixels per finished block and image, counted on the device
+        # (``_count_invalid``): slot k * B + image; ``blocks_finished`` used
+        self._invalid_sums = wp.zeros(INVALID_SLOTS * batch, dtype=wp.int32, device=dev)
+        self.blocks_finished = 0
         self.in_block = 0
         self.last_block_frames = 0
         self.kernel = KERNELS.default(self.device, 0, n)  # the accumulation's variant (``KERNELS``)
@@ -125,6 +135,32 @@ class StatisticalEstimator(Estimator):
     def parameters(self) -> dict:
         return {"block": self.block, "t_min": self.t_min, "t_max": self.t_max, "noise_var": self.noise_var,
                 "smoothing": self.smoothing, "causal": self.causal}
+
+    @property
+    def invalid_counts(self) -> list:
+        """Invalid pixels of each finished block, per sequence: an int64 (B,)
+        array per block (read from the device now, a synchronising copy)."""
+        k = self.blocks_finished
+        sums = self._invalid_sums.numpy()[:k * self.batch].reshape(k, self.batch).astype(np.int64)
+        return list(sums)
+
+    def _count_invalid(self) -> None:
+        """Add the finished block's invalid pixels (``invalid``) per image to
+        its slot of the device counts; grows the slots on the device (no host
+        round trip, a CUDA graph may capture it)."""
+        slot = self.blocks_finished * self.batch
+        if slot + self.batch > self._invalid_sums.shape[0]:
+            grown = wp.zeros(2 * self._invalid_sums.shape[0], dtype=wp.int32, device=self.device)
+            wp.copy(grown, self._invalid_sums, count=self._invalid_sums.shape[0])
+            self._invalid_sums = grown
+        image_pixels = self.height * self.width
+        if self.device.is_cpu:
+            wp.launch(block_kernels.count_invalid_image, self.batch, inputs=[self.invalid, image_pixels, slot],
+                      outputs=[self._invalid_sums], device=self.device)
+        else:
+            wp.launch(block_kernels.count_invalid, self.num_pixels, inputs=[self.invalid, image_pixels, slot],
+                      outputs=[self._invalid_sums], device=self.device)
+        self.blocks_finished += 1
 
     @property
     def lookahead(self) -> int:
@@ -196,7 +232,7 @@ class StatisticalEstimator(Estimator):
                           self.mean, self.m2],
                   outputs=[self.detector_gain, self.detector_offset, self.gain, self.offset, self.estimated,
                            self.invalid], device=self.device)
-        self.invalid_counts.append(self.invalid.numpy().reshape(self.batch, -1).sum(axis=1))
+        self._count_invalid()
         self.last_block_frames = int(n)  # L of the sample being notified (the last block may be shorter)
         self.in_block = 0
         self._notify()

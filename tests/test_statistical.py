@@ -182,3 +182,59 @@ def test_bad_statistical_parameters():
                {"smoothing": 1.0}):
         with pytest.raises(InputError):
             StatisticalEstimator(1, 8, 8, "cpu", **kw)
+
+
+@pytest.mark.parametrize("method", ["statistical", "kalman"])
+def test_invalid_counts_are_counted_on_the_device_per_block_and_image(device, rng, monkeypatch, method):
+    # per block and image, the pixels with no variance (a NumPy count of the
+    # same frames), over more blocks than the device buffer first holds (it grows)
+    # and a partial last block
+    from nuc_warp import statistical
+    from nuc_warp.kalman import KalmanEstimator
+
+    monkeypatch.setattr(statistical, "INVALID_SLOTS", 2)
+    block, blocks, batch, shape = 8, 5, 2, (6, 10)
+    frames = rng.uniform(0.2, 0.7, (block * blocks + 3, batch, *shape)).astype(np.float32)
+    static = rng.random((blocks + 1, batch, *shape)) < 0.15  # static pixels of each block
+    for k in range(blocks + 1):
+        t = slice(k * block, (k + 1) * block)
+        frames[t][:, static[k]] = frames[k * block][static[k]]
+    kind = StatisticalEstimator if method == "statistical" else KalmanEstimator
+    est = kind(batch, *shape, device, block=block, t_min=0.2, t_max=0.7)
+    est.process(to_device_frames(frames[:20], device))  # runs across chunk and block boundaries
+    est.process(to_device_frames(frames[20:], device))
+    est.finish()
+    expected = [(np.ptp(frames[k * block:(k + 1) * block], axis=0) == 0).reshape(batch, -1).sum(axis=1)
+                for k in range(blocks + 1)]
+    assert [c.tolist() for c in expected] == [s.reshape(batch, -1).sum(axis=1).tolist() for s in static]
+    counts = est.invalid_counts
+    assert len(counts) == blocks + 1 and all(c.dtype == np.int64 and c.shape == (batch,) for c in counts)
+    assert [c.tolist() for c in counts] == [c.tolist() for c in expected]
+    assert est.invalid_mask().sum() == expected[-1].sum()
+
+
+@pytest.mark.parametrize("method", ["statistical", "kalman"])
+def test_block_ends_are_captured_in_a_cuda_graph(device, rng, method):
+    # no host round trip at a block end: a graph of process() over two block
+    # ends replays the same parameters, invalid counts and corrected frames
+    from nuc_warp.kalman import KalmanEstimator
+
+    if not wp.get_device(device).is_cuda:
+        pytest.skip("CUDA graphs need a CUDA device")
+    block, batch, shape = 8, 2, (6, 12)
+    frames = rng.uniform(0.2, 0.7, (2 * block, batch, *shape)).astype(np.float32)
+    frames[:, 0, 1, 2] = 0.4  # static: invalid in both blocks
+    frames[block:, 1, 3, 4] = 0.6  # invalid in the second
+    kind = StatisticalEstimator if method == "statistical" else KalmanEstimator
+    eager, graphed = (kind(batch, *shape, device, block=block, t_min=0.2, t_max=0.7) for _ in range(2))
+    y = to_device_frames(frames, device)
+    expected = eager.process(y).numpy()
+    out = wp.empty_like(y)
+    with wp.ScopedCapture(device=device) as capture:
+        graphed.process(y, out)
+    wp.capture_launch(capture.graph)
+    np.testing.assert_array_equal(out.numpy(), expected)
+    assert [c.tolist() for c in graphed.invalid_counts] == [[1, 0], [1, 1]] == \
+        [c.tolist() for c in eager.invalid_counts]
+    for name in ("detector_gain", "detector_offset", "gain", "offset"):
+        np.testing.assert_array_equal(getattr(graphed, name).numpy(), getattr(eager, name).numpy())
