@@ -34,6 +34,7 @@ wp.config.quiet = True
 wp.config.log_level = wp.LOG_WARNING
 
 from nuc_warp.estimator import to_device_frames  # noqa: E402
+from nuc_warp.kalman import KalmanEstimator, stationary_model_covariance  # noqa: E402
 from nuc_warp.lms import LMSEstimator  # noqa: E402
 from nuc_warp.model import CorrelationAccumulator  # noqa: E402
 from nuc_warp.reference import lms_step_fast, mean_constraint, rls_step  # noqa: E402
@@ -97,6 +98,8 @@ class Case:
     name = "case"
     bytes_per_pixel = 0  # bytes a step must move per pixel (reads + writes)
     frames_per_call = 1  # frames one warp_step call processes
+    numpy_frames_per_call = 1  # frames one numpy_step call processes
+    calls_per_period = 1  # warp_step calls of one period of its work (the timed runs hold whole periods)
 
     def __init__(self, device, batch, height, width, rng):
         self.device = wp.get_device(device)
@@ -271,6 +274,132 @@ class BlockStatsCase(Case):
         return g * y + o
 
 
+def kalman_block_numpy(state: dict, count: float, phi, q, m, t_min, t_max, noise_var, min_gain=1e-3) -> None:
+    """The Kalman block end of all pixels, vectorised NumPy, in place on the
+    float32 state (``a``, ``b``, ``paa``, ``pab``, ``pbb``, ``g``, ``o``,
+    ``invalid``, ``shift``, ``mean``, ``m2``; (N,) arrays): the same scalar
+    formulas as kernels/kalman.py in float64 elementwise (nuc_warp.reference.
+    kalman_block does it with (N, 2, 2) matrices, slower); ``state["invalid"]``
+    marks the pixels that kept the prediction."""
+    f8 = np.float64
+    da, db = state["a"].astype(f8) - m[0], state["b"].astype(f8) - m[1]
+    xa = m[0] + phi[0, 0] * da + phi[0, 1] * db
+    xb = m[1] + phi[1, 0] * da + phi[1, 1] * db
+    pa, pc, pb = (state[k].astype(f8) for k in ("paa", "pab", "pbb"))
+    u00, u01 = phi[0, 0] * pa + phi[0, 1] * pc, phi[0, 0] * pc + phi[0, 1] * pb
+    u10, u11 = phi[1, 0] * pa + phi[1, 1] * pc, phi[1, 0] * pc + phi[1, 1] * pb
+    ma = u00 * phi[0, 0] + u01 * phi[0, 1] + q[0, 0]
+    mc = 0.5 * ((u00 * phi[1, 0] + u01 * phi[1, 1]) + (u10 * phi[0, 0] + u11 * phi[0, 1])) + q[0, 1]
+    mb = u10 * phi[1, 0] + u11 * phi[1, 1] + q[1, 1]
+    st2 = f8(t_max - t_min) ** 2 / 12.0
+    tbar = 0.5 * (f8(t_min) + f8(t_max))
+    signal = state["m2"].astype(f8) / (count - 1.0) - noise_var
+    ybar = state["shift"].astype(f8) + state["mean"]
+    z1 = np.sqrt(np.maximum(signal, 0.0) / st2)
+    valid = (signal > 0) & (z1 > min_gain) & np.isfinite(z1) & np.isfinite(ybar)
+    a = np.maximum(xa, min_gain)
+    su2 = a * a * st2
+    var_y = su2 + noise_var
+    var_s2 = (0.8 * su2 * su2 + 4.0 * su2 * noise_var + 2.0 * noise_var ** 2) / count \
+        + 2.0 * var_y * var_y / (count * (count - 1.0))
+    r1 = var_s2 / (4.0 * a * a * st2 * st2)
+    r2 = var_y / count
+    hp10, hp11 = tbar * ma + mc, tbar * mc + mb
+    s00, s01, s11 = ma + r1, hp10, tbar * hp10 + hp11 + r2
+    det = s00 * s11 - s01 * s01
+    i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+    k00, k01 = ma * i00 + hp10 * i01, ma * i01 + hp10 * i11
+    k10, k11 = mc * i00 + hp11 * i01, mc * i01 + hp11 * i11
+    e1, e2 = z1 - xa, ybar - (tbar * xa + xb)
+    oa, ob = xa + k00 * e1 + k01 * e2, xb + k10 * e1 + k11 * e2
+    a00, a01, a10, a11 = 1.0 - k00 - k01 * tbar, -k01, -k10 - k11 * tbar, 1.0 - k11
+    v00, v01 = a00 * ma + a01 * mc, a00 * mc + a01 * mb
+    v10, v11 = a10 * ma + a11 * mc, a10 * mc + a11 * mb
+    oaa = v00 * a00 + v01 * a01 + k00 * k00 * r1 + k01 * k01 * r2
+    oab = 0.5 * ((v00 * a10 + v01 * a11) + (v10 * a00 + v11 * a01)) + k00 * k10 * r1 + k01 * k11 * r2
+    obb = v10 * a10 + v11 * a11 + k10 * k10 * r1 + k11 * k11 * r2
+    valid &= np.isfinite(oa) & np.isfinite(ob) & np.isfinite(oaa) & np.isfinite(oab) & np.isfinite(obb)
+    oa, ob = np.where(valid, oa, xa), np.where(valid, ob, xb)
+    oaa, oab, obb = np.maximum(np.where(valid, oaa, ma), 1e-30), np.where(valid, oab, mc), \
+        np.maximum(np.where(valid, obb, mb), 1e-30)
+    lim = np.sqrt((1.0 - 1e-6) * oaa * obb)
+    g = 1.0 / np.maximum(oa, min_gain)
+    for key, value in (("a", oa), ("b", ob), ("paa", oaa), ("pab", np.clip(oab, -lim, lim)), ("pbb", obb),
+                       ("g", g), ("o", -ob * g)):
+        state[key][:] = value
+    state["invalid"][:] = ~valid
+    state["mean"][:] = 0.0
+    state["m2"][:] = 0.0
+
+
+class KalmanCase(Case):
+    """Kalman filter over blocks (nuc_warp/kalman.py), per frame: the
+    statistical method's per-frame part (shifted Welford moments plus the
+    correction, 16 frames per ``process`` call) and, every 4 calls, the block
+    end of the default block L = 64: the per-pixel predict/update
+    (kernels/kalman.py) and the device-side count of invalid pixels, its cost
+    amortised into the per-frame time. Bytes per pixel and frame: y read and
+    x written (8) plus the block end's state traffic over the 64 frames
+    (reads shift, mean, m2, a, b and P's 3 entries, writes a, b, P, g, o,
+    invalid, mean, m2, then reads invalid to count it: 76 B / 64); the state
+    of each 16-frame run (28 B / 16) is not counted, as in block_stats.
+
+    The NumPy step does a whole block per call (64 frames of the same 16 as
+    the Warp step, cycled; its time is reported per frame): per frame the
+    same Welford update and correction as block_stats' NumPy step, and at
+    the block end ``kalman_block_numpy``, the kernel's float64 scalar
+    formulas vectorised elementwise over all pixels (a float64 equivalent of
+    nuc_warp.reference.kalman_block, faster than its (N, 2, 2) matrix form)."""
+
+    name = "kalman"
+    block = 64
+    frames_per_call = 16
+    numpy_frames_per_call = 64
+    calls_per_period = 4  # block // frames_per_call
+    bytes_per_pixel = 8 + 76 / 64
+    t_min, t_max = 0.2, 0.8
+
+    def __init__(self, device, batch, height, width, rng):
+        super().__init__(device, batch, height, width, rng)
+        self.est = KalmanEstimator(batch, height, width, self.device, block=self.block, t_min=self.t_min,
+                                   t_max=self.t_max)
+        self.chunk = rng.uniform(0.2, 0.8, (self.frames_per_call, *self.shape)).astype(np.float32)
+        self.frames = to_device_frames(self.chunk, self.device)
+        self.corrected = wp.empty_like(self.frames)
+        n = batch * height * width
+        self.chunk = self.chunk.reshape(self.frames_per_call, n)
+        p0 = stationary_model_covariance(self.est.phi, self.est.q)
+        ma, mb = self.est.mean_x
+        self.np_state = {"shift": np.zeros(n, np.float32), "mean": np.zeros(n, np.float32),
+                         "m2": np.zeros(n, np.float32), "a": np.full(n, ma, np.float32),
+                         "b": np.full(n, mb, np.float32), "paa": np.full(n, p0[0, 0], np.float32),
+                         "pab": np.full(n, p0[0, 1], np.float32), "pbb": np.full(n, p0[1, 1], np.float32),
+                         "g": np.full(n, 1.0 / ma, np.float32), "o": np.full(n, -mb / ma, np.float32),
+                         "invalid": np.zeros(n, bool)}
+        self.np_invalid_counts = []
+
+    def warp_step(self):
+        self.est.process(self.frames, self.corrected)
+
+    def numpy_step(self):
+        st = self.np_state
+        shift, mean, m2, g, o = st["shift"], st["mean"], st["m2"], st["g"], st["o"]
+        for t in range(self.block):
+            y = self.chunk[t % self.frames_per_call]
+            if t == 0:
+                shift[:] = y
+            d = y - shift
+            delta = d - mean
+            mean += delta / np.float32(t + 1)
+            m2 += delta * (d - mean)
+            x = g * y + o  # the correction, as the Warp step writes it
+        self.np_last = x  # the block's last corrected frame (tests compare it)
+        est = self.est
+        kalman_block_numpy(st, float(self.block), est.phi, est.q, est.mean_x, self.t_min, self.t_max,
+                           est.noise_var, est.min_gain)
+        self.np_invalid_counts.append(st["invalid"].reshape(self.shape[0], -1).sum(axis=1))
+
+
 class BlockStatsPixelsCase(BlockStatsCase):
     """The statistical method's accumulation with one pixel per thread and
     32-bit loads (accumulate_moments): the baseline of the "x4" kernel."""
@@ -372,7 +501,7 @@ class ConstraintCase(Case):
 
 
 CASES = {c.name: c for c in (LMSCase, LMSQuadsCase, LMSOnePixelCase, RLSCase, RLSRowsCase, BlockStatsCase,
-                             BlockStatsPixelsCase, CorrelationCase, FitCase, ConstraintCase)}
+                             BlockStatsPixelsCase, KalmanCase, CorrelationCase, FitCase, ConstraintCase)}
 
 
 def end_to_end(device: str, sequences: int, frames: int, height: int, width: int, writer_threads=None,
@@ -488,12 +617,15 @@ def run(device: str, cases: list, sizes: list, quick: bool, rows_per_thread=None
             if rows_per_thread and hasattr(case, "est"):
                 case.est.rows_per_thread = rows_per_thread
             pixels = batch * height * width
-            warp_times = repeat_times(case.warp_step, repeats, inner, sync) / case.frames_per_call
+            # whole periods per repetition (the Kalman case's block end every 4 calls)
+            periods = -(-inner // case.calls_per_period) * case.calls_per_period
+            warp_times = repeat_times(case.warp_step, repeats, periods, sync) / case.frames_per_call
             t_warp = float(warp_times.min())
             t0 = time.perf_counter()
             case.numpy_step()
             slow = time.perf_counter() - t0 > 0.2  # e.g. linalg over millions of matrices
-            numpy_times = repeat_times(case.numpy_step, 3 if slow else repeats, 1 if slow else max(1, inner // 4))
+            numpy_times = repeat_times(case.numpy_step, 3 if slow else repeats,
+                                       1 if slow else max(1, inner // 4)) / case.numpy_frames_per_call
             t_numpy = float(numpy_times.min())
             est = getattr(case, "est", None)
             row = {"case": name, "shape": [batch, height, width], "kernel": getattr(est, "kernel", None),
