@@ -680,7 +680,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default=None, help="cpu or cuda:N (default: cuda:0 when present)")
     p.add_argument("--case", nargs="+", choices=sorted(CASES),
-                   default=["block_stats", "lms", "rls", "correlation", "fit"])
+                   default=["block_stats", "kalman", "lms", "rls", "correlation", "fit"])
     p.add_argument("--size", nargs=3, type=int, action="append", metavar=("B", "H", "W"))
     p.add_argument("--quick", action="store_true", help="one size, few repetitions (< 1 min on CPU)")
     p.add_argument("--json", help="write the report as JSON to this path")

@@ -124,7 +124,7 @@ class StatisticalEstimator(Estimator):
         self.estimated = wp.zeros(n, dtype=wp.int32, device=dev)
         self.invalid = wp.zeros(n, dtype=wp.int32, device=dev)
         # invalid pixels per finished block and image, counted on the device
-        # (``_count_invalid``): slot k * B + image; ``blocks_finished`` used
+        # (``_count_invalid``) in slot k * B + image; the first ``blocks_finished`` blocks are used
         self._invalid_sums = wp.zeros(INVALID_SLOTS * batch, dtype=wp.int32, device=dev)
         self.blocks_finished = 0
         self.in_block = 0
