@@ -304,6 +304,22 @@ def count_invalid(
         wp.atomic_add(counts, slot + p // image_pixels, 1)
 
 
+# The CPU path of count_invalid: a C++ loop over the image that clang
+# vectorises (a Warp loop runs scalar, 4x slower).
+COUNT_IMAGE_CPP = r"""
+    const long n = (long)image_pixels;
+    const int* __restrict v = invalid.data + (long)image * n;
+    int total = 0;
+    for (long p = 0; p < n; ++p) total += v[p];
+    counts.data[slot + image] += total;
+"""
+
+
+@wp.func_native(COUNT_IMAGE_CPP)
+def count_image_cpp(invalid: wp.array(dtype=wp.int32), image_pixels: int, slot: int, image: int,
+                    counts: wp.array(dtype=wp.int32)): ...
+
+
 @wp.kernel
 def count_invalid_image(
     invalid: wp.array(dtype=wp.int32),
@@ -313,9 +329,4 @@ def count_invalid_image(
 ):
     """``count_invalid`` with one thread per image (a loop over its pixels);
     launch over B, on the CPU."""
-    image = wp.tid()
-    base = image * image_pixels
-    total = int(0)
-    for p in range(image_pixels):
-        total += invalid[base + p]
-    counts[slot + image] = counts[slot + image] + total
+    count_image_cpp(invalid, image_pixels, slot, wp.tid(), counts)
