@@ -24,8 +24,11 @@ Per regime (driving std, L) and method, after the burn-in (blocks >= 5):
   the statistical method's with the generalized eiv model fitted to its own
   history (the model of ``kf_generalized``). For the filters also
   ``pred_var_a/b``, the filter's own expected value: the mean P- over pixels;
-- ``psnr_predicted``: the PSNR of the frames of block k corrected with that
-  prediction X-_k rather than the previous block's estimate X^_{k-1}.
+- ``psnr`` is that of the estimator's own causal correction: for the
+  statistical method the previous block's estimate X^_{k-1}, for the Kalman
+  filter (its default ``correction="predicted"``) the prediction X-_k;
+  ``psnr_predicted`` and ``psnr_filtered`` correct the frames of block k with
+  X-_k and with X^_{k-1} in NumPy, for every method.
 The raw frames' PSNR and roughness are given per case.
 """
 
@@ -76,6 +79,9 @@ def run(est, frames, burn, sim, h, w, model):
     pa, pb = one_step_prediction(a, b, *model)
     blk = np.arange(start, len(frames)) // sim.block_length
     res["psnr_predicted"] = mean_psnr((frames[start:] - pb[blk]) / pa[blk], sim.scene[start:])
+    # ... and with the previous block's estimate X^_{k-1} (the statistical method's causal correction,
+    # the Kalman filter's with --kalman-correction filtered)
+    res["psnr_filtered"] = mean_psnr((frames[start:] - b[blk - 1]) / a[blk - 1], sim.scene[start:])
     if posterior:
         # the filter's own expected prediction MSE: the mean over pixels of P-_k = Phi P_{k-1} Phi' + Q
         phi, q = est.phi[0], est.q[0]  # image 0's model (one image here)

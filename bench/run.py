@@ -275,13 +275,16 @@ class BlockStatsCase(Case):
         return g * y + o
 
 
-def kalman_block_numpy(state: dict, count: float, phi, q, m, t_min, t_max, noise_var, min_gain=1e-3) -> None:
+def kalman_block_numpy(state: dict, count: float, phi, q, m, t_min, t_max, noise_var, min_gain=1e-3,
+                       predicted=True) -> None:
     """The Kalman block end of all pixels, vectorised NumPy, in place on the
     float32 state (``a``, ``b``, ``paa``, ``pab``, ``pbb``, ``g``, ``o``,
     ``invalid``, ``shift``, ``mean``, ``m2``; (N,) arrays): the same scalar
     formulas as kernels/kalman.py in float64 elementwise (nuc_warp.reference.
     kalman_block does it with (N, 2, 2) matrices, slower); ``state["invalid"]``
-    marks the pixels that kept the prediction."""
+    marks the pixels that kept the prediction; ``g``, ``o`` are the correction
+    of the next block's prediction (``predicted``, the estimator's default)
+    or of X^."""
     f8 = np.float64
     da, db = state["a"].astype(f8) - m[0], state["b"].astype(f8) - m[1]
     xa = m[0] + phi[0, 0] * da + phi[0, 1] * db
@@ -324,9 +327,13 @@ def kalman_block_numpy(state: dict, count: float, phi, q, m, t_min, t_max, noise
     oaa, oab, obb = np.maximum(np.where(valid, oaa, ma), 1e-30), np.where(valid, oab, mc), \
         np.maximum(np.where(valid, obb, mb), 1e-30)
     lim = np.sqrt((1.0 - 1e-6) * oaa * obb)
-    g = 1.0 / np.maximum(oa, min_gain)
+    ca, cb = oa, ob
+    if predicted:  # the correction of the next block: its a priori estimate m + Phi (X^ - m)
+        ca = m[0] + phi[0, 0] * (oa - m[0]) + phi[0, 1] * (ob - m[1])
+        cb = m[1] + phi[1, 0] * (oa - m[0]) + phi[1, 1] * (ob - m[1])
+    g = 1.0 / np.maximum(ca, min_gain)
     for key, value in (("a", oa), ("b", ob), ("paa", oaa), ("pab", np.clip(oab, -lim, lim)), ("pbb", obb),
-                       ("g", g), ("o", -ob * g)):
+                       ("g", g), ("o", -cb * g)):
         state[key][:] = value
     state["invalid"][:] = ~valid
     state["mean"][:] = 0.0

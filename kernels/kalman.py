@@ -38,6 +38,7 @@ def update_kalman_block(
     t_max: wp.array(dtype=wp.float32),
     noise_var: float,
     min_gain: float,
+    predicted: int,
     model: wp.array2d(dtype=wp.float64),
     shift: wp.array(dtype=wp.float32),
     mean: wp.array(dtype=wp.float32),
@@ -57,6 +58,9 @@ def update_kalman_block(
         count: frames in the block (>= 2); image_pixels, t_min, t_max (per
             image of the batch), noise_var, min_gain: as
             ``block_stats.finish_block``.
+        predicted: 1: the correction is that of the next block's a priori
+            estimate m + Phi (X^ - m) (causal: the frames of block k+1 are
+            corrected before their own update); 0: of X^ itself.
         model: the model of each image (array-wide over its pixels), float64
             (B, MODEL_SIZE): phi_aa, phi_ab, phi_ba, phi_bb, q_aa, q_ab, q_bb,
             m_a, m_b (``MODEL_SIZE`` columns; pixel i belongs to image
@@ -65,7 +69,8 @@ def update_kalman_block(
             mean and m2 zeroed on return.
         detector_gain, detector_offset: X^ = [a, b], in/out.
         p_aa, p_ab, p_bb: its covariance P, in/out.
-        gain, offset: the correction 1/a, -b/a, out.
+        gain, offset: the correction 1/a, -b/a of X^ or of its prediction
+            (``predicted``), out.
         invalid: 1 where s^2 <= s_v^2 or the observed gain <= min_gain: the
             pixel keeps the prediction (X-, P-).
     """
@@ -172,9 +177,14 @@ def update_kalman_block(
     p_aa[i] = wp.float32(oaa)
     p_ab[i] = wp.float32(oab)
     p_bb[i] = wp.float32(obb)
-    g = one / wp.max(oa, wp.float64(min_gain))
+    ca = oa
+    cb = ob
+    if predicted != 0:
+        ca = m_a + phi_aa * (oa - m_a) + phi_ab * (ob - m_b)
+        cb = m_b + phi_ba * (oa - m_a) + phi_bb * (ob - m_b)
+    g = one / wp.max(ca, wp.float64(min_gain))
     gain[i] = wp.float32(g)
-    offset[i] = wp.float32(-ob * g)
+    offset[i] = wp.float32(-cb * g)
     invalid[i] = bad
     mean[i] = 0.0
     m2[i] = 0.0

@@ -112,6 +112,9 @@ def _add_kalman_options(p):
     kf.add_argument("--model-method", help="with --model-from REPORT.json: whose fit [statistical]")
     kf.add_argument("--kalman-model", choices=["generalized", "diagonal"], default="generalized",
                     help="the fitted model: full Phi, or Phi = diag(alpha, beta) (default generalized)")
+    kf.add_argument("--kalman-correction", choices=["predicted", "filtered"],
+                    help="causal: correct block k+1 with the prediction m + Phi (X^_k - m) [predicted, the default], "
+                         "or with block k's filtered X^_k; --noncausal: filtered (each block's own)")
     kf.add_argument("--phi", nargs=4, type=float, metavar=("A", "R", "D", "B"),
                     help="the model directly: Phi = [[A, R], [D, B]] per block (with --q and --mean)")
     kf.add_argument("--q", nargs=3, type=float, metavar=("QAA", "QAB", "QBB"), help="driving covariance Q")
@@ -255,7 +258,7 @@ def method_parameters(args, full_scale: float | None = None, method: str | None 
     if method == "kalman":
         return {"block": args.block, "t_min": args.tmin, "t_max": args.tmax, "noise_var": noise_var,
                 "causal": not args.noncausal, "model_from": args.model_from, "kalman_model": args.kalman_model,
-                "model_method": args.model_method, "phi": args.phi, "q": args.q, "mean": args.mean}
+                "model_method": args.model_method, "correction": args.kalman_correction, "phi": args.phi, "q": args.q, "mean": args.mean}
     return {"block": args.block, "t_min": args.tmin, "t_max": args.tmax, "noise_var": noise_var,
             "smoothing": args.smoothing, "causal": not args.noncausal}
 
@@ -283,7 +286,7 @@ _METHOD_OPTIONS = {
     "noise_var_from": ("--noise-var-from", ("statistical", "kalman")), "smoothing": ("--smoothing", ("statistical",)),
     "noncausal": ("--noncausal", ("statistical", "kalman")),
     "model_from": ("--model-from", ("kalman",)), "kalman_model": ("--kalman-model", ("kalman",)),
-    "model_method": ("--model-method", ("kalman",)),
+    "model_method": ("--model-method", ("kalman",)), "kalman_correction": ("--kalman-correction", ("kalman",)),
     "phi": ("--phi", ("kalman",)), "q": ("--q", ("kalman",)), "mean": ("--mean", ("kalman",)),
 }
 

@@ -17,6 +17,7 @@ from .kernels import kalman as kalman_kernels
 from .statistical import StatisticalEstimator
 
 MODELS = ("generalized", "diagonal")
+CORRECTIONS = ("predicted", "filtered")
 
 
 def stationary_model_covariance(phi, q) -> np.ndarray:
@@ -113,6 +114,11 @@ class KalmanEstimator(StatisticalEstimator):
             (default: each model's stationary covariance
             Sigma = Phi Sigma Phi' + Q).
         model_source: where the model came from (for the run's metadata).
+        correction: what corrects the frames of block k+1 when causal:
+            "predicted" (the default), its a priori estimate
+            m + Phi (X^_k - m), the filter's best estimate before the block's
+            own data; or "filtered", X^_k itself (the estimate of the block
+            before). Non-causal: "filtered", each block's own X^.
 
     Before the first block the correction uses the prior m. Invalid pixels
     of a block (variance not above s_v^2) keep the prediction and are
@@ -132,7 +138,16 @@ class KalmanEstimator(StatisticalEstimator):
     def __init__(self, batch, height, width, device=None, *, phi=((0.9, 0.0), (0.0, 0.9)),
                  q=((1e-4, 0.0), (0.0, 1e-4)), mean=(1.0, 0.0), p0=None, block: int = 64,
                  t_min: float | None = None, t_max: float | None = None, noise_var: float = 0.0,
-                 causal: bool = True, min_gain: float = 1e-3, model_source: str = "given"):
+                 causal: bool = True, min_gain: float = 1e-3, model_source: str = "given",
+                 correction: str | None = None):
+        if correction is None:
+            correction = "predicted" if causal else "filtered"
+        if correction not in CORRECTIONS:
+            raise InputError(f"--kalman-correction must be one of {', '.join(CORRECTIONS)}, got '{correction}'")
+        if correction == "predicted" and not causal:
+            raise InputError("--kalman-correction predicted is for the causal filter: --noncausal corrects each "
+                             "block with its own filtered estimate (drop one of the two)")
+        self.correction = correction
         super().__init__(batch, height, width, device, block=block, t_min=t_min, t_max=t_max, noise_var=noise_var,
                          smoothing=0.0, causal=causal, min_gain=min_gain)
         self.phi, self.q, self.mean_x = check_models(phi, q, mean, batch)
@@ -166,7 +181,7 @@ class KalmanEstimator(StatisticalEstimator):
         stat = super().parameters
         return {"block": self.block, "t_min": stat["t_min"], "t_max": stat["t_max"], "noise_var": self.noise_var,
                 "causal": self.causal, "phi": _shared_model(self.phi), "q": _shared_model(self.q),
-                "mean": _shared_model(self.mean_x), "model": self.model_source}
+                "mean": _shared_model(self.mean_x), "model": self.model_source, "correction": self.correction}
 
     def image_parameters(self, image: int) -> dict:
         stat = super().image_parameters(image)
@@ -178,7 +193,7 @@ class KalmanEstimator(StatisticalEstimator):
         kernel alone; ``_finish_block`` adds the counts and the observers)."""
         wp.launch(kalman_kernels.update_kalman_block, self.num_pixels,
                   inputs=[n, self.height * self.width, self.range_min, self.range_max, self.noise_var,
-                          self.min_gain, self.model, self.shift, self.mean, self.m2],
+                          self.min_gain, int(self.correction == "predicted"), self.model, self.shift, self.mean, self.m2],
                   outputs=[self.detector_gain, self.detector_offset, self.p_aa, self.p_ab, self.p_bb, self.gain,
                            self.offset, self.invalid], device=self.device)
 

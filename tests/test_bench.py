@@ -69,12 +69,20 @@ def test_kalman_block_numpy_matches_the_reference(bench):
     x_ref, p_ref, invalid_ref = kalman_block(np.stack([a, b], -1).astype(np.float64), p.astype(np.float64),
                                              state["shift"].astype(np.float64) + state["mean"],
                                              state["m2"].astype(np.float64), count, phi, q, m, t_min, t_max, noise)
+    filtered = {k: v.copy() for k, v in state.items()}
     bench.kalman_block_numpy(state, count, phi, q, m, t_min, t_max, noise)
+    bench.kalman_block_numpy(filtered, count, phi, q, m, t_min, t_max, noise, predicted=False)
     assert invalid_ref[:7].all() and invalid_ref.sum() == 7
     np.testing.assert_array_equal(state["invalid"], invalid_ref)
     np.testing.assert_allclose(state["a"], x_ref[:, 0], rtol=1e-6)
     np.testing.assert_allclose(state["b"], x_ref[:, 1], rtol=1e-6, atol=1e-7)
     for key, (i, j) in (("paa", (0, 0)), ("pab", (0, 1)), ("pbb", (1, 1))):
         np.testing.assert_allclose(state[key], p_ref[:, i, j], rtol=1e-5, atol=1e-12, err_msg=key)
-    np.testing.assert_allclose(state["g"], 1 / x_ref[:, 0], rtol=1e-6)
+    # the correction: of the next block's prediction m + Phi (X^ - m) (default), or of X^
+    x_next = m + (x_ref - m) @ phi.T
+    np.testing.assert_allclose(state["g"], 1 / x_next[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(state["o"], -x_next[:, 1] / x_next[:, 0], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(filtered["g"], 1 / x_ref[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(filtered["o"], -x_ref[:, 1] / x_ref[:, 0], rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(filtered["a"], state["a"])
     assert not state["mean"].any() and not state["m2"].any()

@@ -298,3 +298,33 @@ def test_kalman_eval_columns_against_the_truth(device):
     assert out["kf_generalized"]["pred_mse_a"] < out["kf_diagonal"]["pred_mse_a"]
     # PSNR: the filter's correction beats the statistical one's, which beats the raw frames at slow drift
     assert kf["psnr"] > st["psnr"] + 0.3 and st["psnr"] > raw["psnr"] + 0.5, (kf["psnr"], st["psnr"], raw["psnr"])
+
+
+@pytest.mark.parametrize("correction", ["predicted", "filtered"])
+def test_causal_correction_of_the_next_block(device, correction):
+    """Causal: block k+1 is corrected with the a priori estimate
+    m + Phi (X^_k - m) (default) or with X^_k (``filtered``); the first block with m."""
+    _, frames = drift_sequence(blocks=3)
+    m = np.array([1.0, 0.05])
+    kw = {} if correction == "predicted" else {"correction": "filtered"}
+    est = KalmanEstimator(1, 16, 20, device, phi=PHI, q=true_q(0.02), mean=m, block=100, t_min=T_MIN, t_max=T_MAX,
+                          noise_var=NOISE**2, **kw)
+    assert est.correction == correction and est.parameters["correction"] == correction
+    history = collect_history(est)
+    corrected = est.process(to_device_frames(frames, device)).numpy().reshape(frames.shape)
+    np.testing.assert_allclose(corrected[:100], (frames[:100] - m[1]) / m[0], rtol=1e-5, atol=1e-6)
+    for k in (1, 2):
+        x = np.stack([history[k - 1][0].ravel(), history[k - 1][1].ravel()], -1).astype(np.float64)
+        if correction == "predicted":
+            x = m + (x - m) @ np.asarray(PHI).T
+        a, b = (v.reshape(16, 20) for v in x.T)
+        np.testing.assert_allclose(corrected[100 * k:100 * (k + 1)], (frames[100 * k:100 * (k + 1)] - b) / a,
+                                   rtol=1e-5, atol=1e-5)
+
+
+def test_predicted_correction_needs_the_causal_filter():
+    with pytest.raises(InputError, match="causal"):
+        KalmanEstimator(1, 4, 4, "cpu", causal=False, correction="predicted")
+    with pytest.raises(InputError, match="kalman-correction"):
+        KalmanEstimator(1, 4, 4, "cpu", correction="smoothed")
+    assert KalmanEstimator(1, 4, 4, "cpu", causal=False).correction == "filtered"
