@@ -110,8 +110,8 @@ def visible_gpus() -> list:
     return given[:count] if given else [str(i) for i in range(count)]
 
 
-def parse_workers(value: str) -> int | str:
-    """``--workers``: a positive count or ``auto``."""
+def _count_or_auto(flag: str, value: str) -> int | str:
+    """A positive count or ``auto`` for ``flag``."""
     if value == "auto":
         return value
     try:
@@ -119,8 +119,13 @@ def parse_workers(value: str) -> int | str:
     except ValueError:
         n = 0
     if n < 1:
-        raise InputError(f"--workers must be a positive number or 'auto', got '{value}'")
+        raise InputError(f"{flag} must be a positive number or 'auto', got '{value}'")
     return n
+
+
+def parse_workers(value: str) -> int | str:
+    """``--workers``: a positive count or ``auto``."""
+    return _count_or_auto("--workers", value)
 
 
 def _local_cluster(workers):
@@ -605,15 +610,7 @@ GPU_PER_TASK = 4  # --per-task auto on CUDA workers: sequences per task (per lau
 
 def parse_per_task(value: str) -> int | str:
     """``--per-task``: a positive count or ``auto``."""
-    if value == "auto":
-        return value
-    try:
-        n = int(value)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise InputError(f"--per-task must be a positive number or 'auto', got '{value}'")
-    return n
+    return _count_or_auto("--per-task", value)
 
 
 def worker_device(device) -> str:
