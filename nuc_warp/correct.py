@@ -234,7 +234,8 @@ class CorrectionSummary:
             clamped = f"; {s.clamped_pixels} pixel(s) clamped to the half range +-{HALF_MAX:g}" \
                 if s.clamped_pixels else ""
             rougher = ""
-            if s.roughness_corrected > ROUGHER_WARNING * s.roughness_raw:  # e.g. --tmin/--tmax that miss the data
+            # e.g. --tmin/--tmax that miss the data; a flat raw sequence (roughness 0) has nothing to compare
+            if s.roughness_raw > 0 and s.roughness_corrected > ROUGHER_WARNING * s.roughness_raw:
                 rougher = (f"; WARNING: the corrected frames are {s.roughness_corrected / s.roughness_raw:.3g}x as "
                            f"rough as the raw ones: check the method's parameters")
             out.append(f"{s.name}: {s.frames_written}/{s.frames_in} frames -> {s.output}{note}; mean roughness "
@@ -506,11 +507,12 @@ def _warn_short_sequences(readers, estimator) -> None:
     estimate: a sequence of at most one block comes out uncorrected."""
     for r in readers:
         if estimator.causal and r.num_frames <= estimator.block:
-            log.warning("%s: %d frames, not more than one block (--block %d): the causal statistical method "
+            log.warning("%s: %d frames, not more than one block (--block %d): the causal %s method "
                         "leaves them uncorrected; use a shorter --block or --noncausal", r.path, r.num_frames,
-                        estimator.block)
+                        estimator.block, estimator.method)
         elif r.num_frames < 2:
-            log.warning("%s: 1 frame: the statistical method needs at least 2 to estimate anything", r.path)
+            log.warning("%s: 1 frame: the %s method needs at least 2 to estimate anything", r.path,
+                        estimator.method)
 
 
 def _correct_group(readers, writers, estimator, chunk_frames, units, summary, bar, pool, use_graphs, record):

@@ -26,6 +26,7 @@ Needs the optional extra ``nuc-warp[distributed]`` (dask[distributed]).
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import threading
 import time
@@ -147,8 +148,19 @@ def _local_cluster(workers):
         if gpus:
             env["CUDA_VISIBLE_DEVICES"] = gpus[i % len(gpus)]
         specs[i] = {"cls": Nanny, "options": {"nthreads": 1, "env": env, "silence_logs": 40}}
-    return SpecCluster(workers=specs, scheduler={"cls": Scheduler, "options": {"dashboard": False}},
-                       silence_logs=40), workers
+    # The worker processes ignore SIGINT (inherited: they start while this process ignores it), so that
+    # Ctrl-C, sent by a terminal to the whole process group, reaches this process alone: it cancels the
+    # batch and closes the cluster, instead of every worker printing a KeyboardInterrupt traceback. A
+    # Ctrl-C during the cluster's start (a few seconds) is ignored too.
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
+    try:
+        cluster = SpecCluster(workers=specs, scheduler={"cls": Scheduler, "options": {"dashboard": False}},
+                              silence_logs=40)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
+    return cluster, workers
 
 
 def _connect(scheduler: str):

@@ -326,7 +326,8 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
         return {**params, "phi": phi, "q": q, "mean": mean, "model_source": "given"}
     if model_from != "self":
         method = params.pop("model_method", None)
-        return {**params, **model_from_report(model_from, kind, method, params)}
+        return {**params, **model_from_report(model_from, kind, method, params,
+                                              full_scales=[r.full_scale for r in readers])}
     if params.pop("model_method", None) is not None:
         raise InputError("--model-method chooses the fit of a --model-from REPORT.json, not of --model-from self: "
                          "drop it or give the report")
@@ -350,13 +351,17 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
             "t_max": fit["t_max"], "model_source": f"self ({kind}, eiv)"}
 
 
-def model_from_report(path: str, kind: str = "generalized", method: str | None = None, params: dict | None = None):
+def model_from_report(path: str, kind: str = "generalized", method: str | None = None, params: dict | None = None,
+                      full_scales=()):
     """Phi, Q, m from a ``nuc-warp model`` report.json: the array-level fit of
     ``method`` (default: statistical when the report has it, else its only
     method). ``generalized`` takes its Phi and Q; ``diagonal`` its (alpha,
     beta) and the stationary variances of the generalized fit. The report's a
     and b are defined by its irradiance range: a run without --tmin/--tmax
-    takes it; one with a different range is an error."""
+    takes it; one with a different range is an error. So is a block length
+    (``params["block"]``) or a full scale (``full_scales``, the run's
+    readers') other than the report's: Phi, Q and m are per block of its L
+    frames, in its normalised units."""
     import json
 
     try:
@@ -386,6 +391,15 @@ def model_from_report(path: str, kind: str = "generalized", method: str | None =
            "model_source": f"{path} ({method}, {kind})"}
     rng = fit.get("irradiance_range")
     params = params or {}
+    block = (fit.get("parameters") or {}).get("block")
+    if block is not None and params.get("block") is not None and int(params["block"]) != int(block):
+        raise InputError(f"{path}: its model is per block of {block} frames, the run's --block is {params['block']}: "
+                         f"give --block {block}")
+    scale = report.get("full_scale")
+    for fs in full_scales:
+        if scale is not None and not np.isclose(float(fs), float(scale), rtol=1e-6):
+            raise InputError(f"{path}: its model is in units of the full scale {float(scale):g} counts, this run "
+                             f"normalises by {float(fs):g}: give the same --bits or --full-scale {float(scale):g}")
     if rng is not None:
         if params.get("t_min") is None:
             out["t_min"], out["t_max"] = float(rng[0]), float(rng[1])

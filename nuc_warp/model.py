@@ -364,6 +364,7 @@ def run_model(reader, *, methods=METHODS, estimator: str = "centered", centre: s
         raise InputError(f"true scene shape {np.shape(scene)} differs from the sequence's {reader.shape}")
     device = resolve_device(device)
     method_params = {m: dict((method_params or {}).get(m, {})) for m in methods}
+    range_given = {m: method_params[m].get("t_min") is not None for m in methods}
     num_frames, height, width = reader.shape
     reader.validate()
 
@@ -452,6 +453,7 @@ def run_model(reader, *, methods=METHODS, estimator: str = "centered", centre: s
         mse, nmse = predictors[m].results(n_pix)
         report["methods"][m] = _method_report(estimators[m], fits[m], used[m], mse, nmse, predictors[m].evaluated,
                                               reader.full_scale, rough[m], notes.get(m), ranges.get(m))
+        report["methods"][m]["irradiance_range_source"] = "given" if range_given[m] else "estimated"
     report["roughness_raw"] = float(np.mean(rough["raw"]))
     report["_series"] = {k: np.asarray(v) for k, v in rough.items()}
     report["_figure"] = figure

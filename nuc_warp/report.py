@@ -110,7 +110,8 @@ def units_text(report: dict) -> str:
     for m, r in report["methods"].items():
         if r.get("irradiance_range"):
             lo, hi = r["irradiance_range"]
-            given = r["parameters"].get("t_min") is not None
+            given = r.get("irradiance_range_source", "given" if r["parameters"].get("t_min") is not None
+                          else "estimated") == "given"
             parts.append(f"{m}: a and b are defined for T uniform in [{lo:.4g}, {hi:.4g}] "
                          f"({'given' if given else 'estimated from the first block, assuming the array-average detector is a = 1, b = 0'}).")
         elif m in ("lms", "rls"):

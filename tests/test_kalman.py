@@ -211,7 +211,10 @@ def test_cli_kalman_model_from_self_end_to_end(tmp_path, capsys):
                          (["--model-from", report, *given], "--model-from would choose otherwise"),
                          (["--kalman-model", "diagonal", *given], "--kalman-model would choose otherwise"),
                          (["--model-method", "lms", *given], "--model-method would choose otherwise"),
-                         (["--model-method", "lms"], "not of --model-from self")):
+                         (["--model-method", "lms"], "not of --model-from self"),
+                         # the report's model is per block of 50 frames, in units of the 14-bit full scale
+                         (["--model-from", report, "--block", "25"], "give --block 50"),
+                         (["--model-from", report, "--bits", "16"], "full scale 16383 counts")):
         assert main(argv + ["--overwrite"] + bad) == 2
         assert message in capsys.readouterr().err
 

@@ -237,6 +237,13 @@ def test_prediction_mse_ranks_the_models(device):
         assert 0 < mse["generalized"] < 0.9 * mse["diagonal"] < 0.9 * mse["identity"], mse
         assert mse["identity"] > 1e-6
     assert rep["irradiance"] == "own block estimate"
+    from nuc_warp.report import units_text
+
+    assert r["irradiance_range_source"] == "given" and "(given)" in units_text(rep)
+    estimated = {"statistical": {"block": 400, "noise_var": 1e-6}}
+    rep = run_model(reader, methods=["statistical"], device=device, method_params=estimated, chunk_frames=400)
+    assert rep["methods"]["statistical"]["irradiance_range_source"] == "estimated"
+    assert "(given)" not in units_text(rep) and "estimated from the first block" in units_text(rep)
 
 
 def test_statistical_noise_covariance_against_monte_carlo(device):
