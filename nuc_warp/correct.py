@@ -45,6 +45,7 @@ HALF_HEADROOM = 2.0
 # a NUC removes fixed-pattern noise: corrected frames much rougher than the raw
 # ones mean wrong parameters (an irradiance range that misses the data, ...)
 ROUGHER_WARNING = 1.5
+INVALID_WARNING = 0.1  # the summary warns when more of a frame's pixels than this have no valid gain
 
 
 def default_device() -> str:
@@ -187,6 +188,7 @@ class SequenceSummary:
     roughness_raw: float = 0.0
     roughness_corrected: float = 0.0
     invalid_pixels: int | None = None
+    image_pixels: int = 0  # H * W: what invalid_pixels is a part of
     note: str = ""  # e.g. how a resumed run started
     frames_processed: int | None = None  # frames corrected by this run (fewer when resumed); None: frames_in
     full_scale: float = 1.0
@@ -238,6 +240,11 @@ class CorrectionSummary:
             if s.roughness_raw > 0 and s.roughness_corrected > ROUGHER_WARNING * s.roughness_raw:
                 rougher = (f"; WARNING: the corrected frames are {s.roughness_corrected / s.roughness_raw:.3g}x as "
                            f"rough as the raw ones: check the method's parameters")
+            if s.invalid_pixels and s.image_pixels and s.invalid_pixels > INVALID_WARNING * s.image_pixels:
+                rougher += (f"; WARNING: {s.invalid_pixels / s.image_pixels:.0%} of the pixels have no valid gain "
+                            f"in the last block (its variance does not exceed the read noise: a static scene, a "
+                            f"short last block or an irradiance range that misses the data?), so they keep the "
+                            f"previous estimate (the Kalman filter: its prediction)")
             out.append(f"{s.name}: {s.frames_written}/{s.frames_in} frames -> {s.output}{note}; mean roughness "
                        f"raw {s.roughness_raw:.5f} corrected {s.roughness_corrected:.5f}{invalid}{scale}{pixels}"
                        f"{clamped}{rougher}")
@@ -474,7 +481,8 @@ def _start_records(readers, folders, writers, outdir, groups, estimators, method
                                             old["frames_written"], old["roughness"]["raw"],
                                             old["roughness"]["corrected"], old.get("invalid_pixels"),
                                             note="complete already: nothing to do", frames_processed=0,
-                                            irradiance_range=old.get("irradiance_range"))
+                                            irradiance_range=old.get("irradiance_range"),
+                                            image_pixels=readers[k].height * readers[k].width)
                             for k, _, old in plan])
             continue
         restored = None
@@ -518,7 +526,8 @@ def _warn_short_sequences(readers, estimator) -> None:
 def _correct_group(readers, writers, estimator, chunk_frames, units, summary, bar, pool, use_graphs, record):
     num_frames = readers[0].num_frames
     batch = len(readers)
-    infos = [SequenceSummary(r.name, w.folder, r.num_frames) for r, w in zip(readers, writers)]
+    infos = [SequenceSummary(r.name, w.folder, r.num_frames, image_pixels=r.height * r.width)
+             for r, w in zip(readers, writers)]
     rough_raw = np.zeros(batch)
     rough_corr = np.zeros(batch)
     scales = [np.float32(r.full_scale if units == "counts" else 1.0) for r in readers]

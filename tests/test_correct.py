@@ -199,3 +199,23 @@ def test_summary_warns_when_the_correction_roughens_the_frames(tmp_path):
     good = correct_sequences([ArrayReader(sim.frames, name="s", bits=14)], str(tmp_path / "good"),
                              method="statistical", device="cpu", method_params={"block": 10})
     assert "WARNING" not in good.lines()[0]
+
+
+@pytest.mark.parametrize("method", ["statistical", "kalman"])
+def test_summary_warns_when_many_pixels_have_no_valid_gain(tmp_path, method):
+    """A scene static in the left half of the frame: those pixels get no valid
+    gain; the summary says how many and warns (here 50 %, above 10 %)."""
+    sim = simulate_sequence(48, 12, 16, seed=2, bits=14)
+    frames = sim.frames.copy()
+    frames[:, :, :8] = frames[0, :, :8]  # static left half
+    params = {"block": 8, "t_min": 0.2, "t_max": 0.7}
+    if method == "kalman":
+        params.update(phi=((0.9, 0.0), (0.0, 0.9)), q=((1e-4, 0.0), (0.0, 1e-4)), mean=(1.0, 0.0))
+    summary = correct_sequences([ArrayReader(frames, name="half", bits=14)], str(tmp_path / "o"), method=method,
+                                device="cpu", method_params=params)
+    line = summary.lines()[0]
+    assert summary.sequences[0].invalid_pixels == 12 * 8 and "96 pixel(s) without a valid gain" in line
+    assert "WARNING: 50% of the pixels have no valid gain" in line
+    moving = correct_sequences([ArrayReader(sim.frames, name="moving", bits=14)], str(tmp_path / "m"),
+                               method=method, device="cpu", method_params=params)
+    assert "WARNING" not in moving.lines()[0]
