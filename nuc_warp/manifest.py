@@ -464,8 +464,10 @@ class GroupRecord:
         m = self.manifests[0]
         where = f"checkpoint at frame {m['checkpoint']['frame']}" if m["checkpoint"] else "no checkpoint yet"
         # a note on the exception, not a log line: the CLI prints both on its one error line
+        # a bad input (a NaN frame, a correction that diverged) stops a resumed run again at the same frame
+        fix = "once its cause is fixed, " if isinstance(exc, InputError) else ""
         note = (f"{', '.join(self.folders)}: run incomplete, {min(self.prefix(b) for b in range(len(self.folders)))} "
-                f"of {m['frames_in']} frames written ({where}); the same command with --resume continues it")
+                f"of {m['frames_in']} frames written ({where}); {fix}the same command with --resume continues it")
         try:
             exc.add_note(note)
         except AttributeError:  # Python 3.10

@@ -261,8 +261,11 @@ def test_diverging_correction_stops_before_writing_nonfinite_frames(tmp_path, de
     out = tmp_path / "o"
     first_unwritten = poison_at // 8 * 8  # chunks of 8 frames: the bad one is not written at all
     with pytest.raises(InputError, match=rf"^s1: the correction diverged at frame {poison_at} \(1 NaN/Inf "
-                                         rf"corrected pixel\(s\)\); stopped before writing frame {first_unwritten}"):
+                                         rf"corrected pixel\(s\)\); stopped before writing frame {first_unwritten}"
+                       ) as info:
         correct_sequences(readers, str(out), device=device, chunk_frames=8, pixel_type="float")
+    # the same input stops a resumed run again: the note says to fix the cause first
+    assert "once its cause is fixed, the same command with --resume continues it" in " ".join(info.value.__notes__)
     for name in ("s0", "s1"):
         written = sorted(os.listdir(out / name)) if (out / name).exists() else []
         assert "parameters.exr" not in written
