@@ -258,8 +258,7 @@ def correct_group(task: dict) -> dict:
                 marker, rerun = _claim(m["folder"], task["token"])
                 markers.append(marker)
                 reader = open_sequence(m["input"], **task["input_options"])
-                reader.validate()
-                reader.validate = _validated  # checked once: correct_sequences need not read it again
+                reader.validate()  # checked once: correct_sequences does not read it again
                 ready.append((i, reader, marker, rerun))
             except Exception as exc:  # noqa: BLE001 - one line per member, as the CLI's
                 results[i] = {"error": _error_line(exc)}
@@ -292,10 +291,6 @@ def correct_group(task: dict) -> dict:
         for marker in markers:
             if os.path.exists(marker):
                 os.remove(marker)
-
-
-def _validated(*args, **kwargs) -> None:
-    """A reader's ``validate`` once it has been validated."""
 
 
 def _claim(folder: str, token: str) -> tuple:

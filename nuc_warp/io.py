@@ -167,7 +167,10 @@ class FrameReader:
         """Check the whole sequence before any output is written, chunk by
         chunk: float data for NaN/Inf, integer counts for values above the full
         scale (not scanned when the dtype cannot hold one, e.g. uint16 data
-        without --bits)."""
+        without --bits). A sequence checked once for its full scale is not
+        read again (a Dask task checks its members before their group runs)."""
+        if getattr(self, "_validated_for", None) == self.full_scale:
+            return
         check_finite, check_range = self.dtype.kind == "f", self._counts_can_exceed()
         if not (check_finite or check_range):
             return
@@ -177,6 +180,7 @@ class FrameReader:
                 self._check_finite(block, start)
             if check_range:
                 self._check_range(block, start)
+        self._validated_for = self.full_scale
 
     def frame_file(self, index: int) -> str:
         """The file that holds frame ``index`` (for error messages)."""
