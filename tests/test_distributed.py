@@ -102,6 +102,37 @@ def test_bad_input_fails_alone(scheduler, inputs, tmp_path, capsys):
     assert not os.path.exists(out_dir / "nan" / "frame_000000.exr")
 
 
+def kill_worker_when_checkpointed(scheduler, folder, key_part):
+    """Start a thread that SIGKILLs the worker processing the task whose key
+    holds ``key_part`` once ``folder``'s run.json records a checkpoint at
+    frame >= 32: ``(thread, killed)``, killed the list of the checkpoints
+    (run.json's ``checkpoint``) at which a worker was killed."""
+    killed = []
+
+    def kill():
+        client = distributed.Client(scheduler, set_as_default=False)
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                try:
+                    m = manifest(folder)
+                except (OSError, ValueError):
+                    m = None
+                if m and m["status"] == "incomplete" and (m["checkpoint"] or {}).get("frame", 0) >= 32:
+                    busy = [w for w, keys in client.processing().items() if any(key_part in str(k) for k in keys)]
+                    if busy:
+                        os.kill(client.run(os.getpid, workers=busy)[busy[0]], signal.SIGKILL)
+                        killed.append(m["checkpoint"])
+                        return
+                time.sleep(0.01)
+        finally:
+            client.close()
+
+    thread = threading.Thread(target=kill)
+    thread.start()
+    return thread, killed
+
+
 def test_killed_worker_resumes(scheduler, tmp_path, capsys):
     """SIGKILL the worker process running the long sequence after its first
     checkpoints: the scheduler reruns the task, which resumes there."""
@@ -110,31 +141,7 @@ def test_killed_worker_resumes(scheduler, tmp_path, capsys):
     opts = ["--device", "cpu", "--quiet", "--chunk", "8", "--checkpoint-seconds", "0", "--writer-threads", "1"]
     assert main(["correct", long, short, "-o", str(tmp_path / "one"), *opts]) == 0
     capsys.readouterr()
-    killed = []
-
-    def kill_when_checkpointed():
-        client = distributed.Client(scheduler, set_as_default=False)
-        try:
-            path = tmp_path / "dask" / "long" / "run.json"
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:
-                try:
-                    m = manifest(path.parent)
-                except (OSError, ValueError):
-                    m = None
-                if m and m["status"] == "incomplete" and (m["checkpoint"] or {}).get("frame", 0) >= 32:
-                    busy = [w for w, keys in client.processing().items() if any("long" in str(k) for k in keys)]
-                    if busy:
-                        pid = client.run(os.getpid, workers=busy)[busy[0]]
-                        os.kill(pid, signal.SIGKILL)
-                        killed.append(m["checkpoint"]["frame"])
-                        return
-                time.sleep(0.01)
-        finally:
-            client.close()
-
-    killer = threading.Thread(target=kill_when_checkpointed)
-    killer.start()
+    killer, killed = kill_worker_when_checkpointed(scheduler, tmp_path / "dask" / "long", "long")
     status = main(["correct", long, short, "-o", str(tmp_path / "dask"), "--scheduler", scheduler, *opts])
     killer.join()
     out = capsys.readouterr().out
@@ -300,29 +307,7 @@ def test_killed_worker_resumes_group(scheduler, tmp_path, capsys):
     opts = ["--device", "cpu", "--quiet", "--chunk", "8", "--checkpoint-seconds", "0", "--writer-threads", "1"]
     assert main(["correct", *longs, "-o", str(tmp_path / "one"), *opts]) == 0
     capsys.readouterr()
-    killed = []
-
-    def kill_when_checkpointed():
-        client = distributed.Client(scheduler, set_as_default=False)
-        try:
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:
-                try:
-                    m = manifest(tmp_path / "dask" / "long1")
-                except (OSError, ValueError):
-                    m = None
-                if m and m["status"] == "incomplete" and (m["checkpoint"] or {}).get("frame", 0) >= 32:
-                    busy = [w for w, keys in client.processing().items() if any("long0+1" in str(k) for k in keys)]
-                    if busy:
-                        os.kill(client.run(os.getpid, workers=busy)[busy[0]], signal.SIGKILL)
-                        killed.append(m["checkpoint"])
-                        return
-                time.sleep(0.01)
-        finally:
-            client.close()
-
-    killer = threading.Thread(target=kill_when_checkpointed)
-    killer.start()
+    killer, killed = kill_worker_when_checkpointed(scheduler, tmp_path / "dask" / "long1", "long0+1")
     status = main(["correct", *longs, "-o", str(tmp_path / "dask"), "--scheduler", scheduler, "--per-task", "2",
                    *opts])
     killer.join()
