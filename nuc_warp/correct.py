@@ -235,19 +235,19 @@ class CorrectionSummary:
             pixels = f"; float EXR ({s.pixel_type_reason})" if s.pixel_type_reason else ""
             clamped = f"; {s.clamped_pixels} pixel(s) clamped to the half range +-{HALF_MAX:g}" \
                 if s.clamped_pixels else ""
-            rougher = ""
+            warnings = ""
             # e.g. --tmin/--tmax that miss the data; a flat raw sequence (roughness 0) has nothing to compare
             if s.roughness_raw > 0 and s.roughness_corrected > ROUGHER_WARNING * s.roughness_raw:
-                rougher = (f"; WARNING: the corrected frames are {s.roughness_corrected / s.roughness_raw:.3g}x as "
+                warnings = (f"; WARNING: the corrected frames are {s.roughness_corrected / s.roughness_raw:.3g}x as "
                            f"rough as the raw ones: check the method's parameters")
             if s.invalid_pixels and s.image_pixels and s.invalid_pixels > INVALID_WARNING * s.image_pixels:
-                rougher += (f"; WARNING: {s.invalid_pixels / s.image_pixels:.0%} of the pixels have no valid gain "
+                warnings += (f"; WARNING: {s.invalid_pixels / s.image_pixels:.0%} of the pixels have no valid gain "
                             f"in the last block (its variance does not exceed the read noise: a static scene, a "
                             f"short last block or an irradiance range that misses the data?), so they keep the "
                             f"previous estimate (the Kalman filter: its prediction)")
             out.append(f"{s.name}: {s.frames_written}/{s.frames_in} frames -> {s.output}{note}; mean roughness "
                        f"raw {s.roughness_raw:.5f} corrected {s.roughness_corrected:.5f}{invalid}{scale}{pixels}"
-                       f"{clamped}{rougher}")
+                       f"{clamped}{warnings}")
         processed = self.frames_processed
         this_run = "" if processed == self.frames_in else f" ({processed} corrected by this run)"
         rate = f", {self.frames_per_second:.1f} frames/s" if processed else ""

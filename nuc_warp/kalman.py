@@ -184,9 +184,9 @@ class KalmanEstimator(StatisticalEstimator):
                 "mean": _shared_model(self.mean_x), "model": self.model_source, "correction": self.correction}
 
     def image_parameters(self, image: int) -> dict:
-        stat = super().image_parameters(image)
-        return {**self.parameters, "t_min": stat["t_min"], "t_max": stat["t_max"], "phi": self.phi[image].tolist(),
-                "q": self.q[image].tolist(), "mean": self.mean_x[image].tolist()}
+        # the statistical method's (this class's parameters with the image's range) and the image's model
+        return {**super().image_parameters(image), "phi": self.phi[image].tolist(), "q": self.q[image].tolist(),
+                "mean": self.mean_x[image].tolist()}
 
     def launch_block_end(self, n: float) -> None:
         """Predict and update at the end of a block of ``n`` frames (the

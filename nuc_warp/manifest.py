@@ -480,7 +480,7 @@ class GroupRecord:
             manifest.update(status="complete", frames_written=info.frames_written, checkpoint=None, updated=_now(),
                             roughness={"raw": info.roughness_raw, "corrected": info.roughness_corrected},
                             invalid_pixels=info.invalid_pixels)
-            if getattr(info, "irradiance_range", None) is not None:  # the statistical and Kalman methods
+            if info.irradiance_range is not None:  # the statistical and Kalman methods
                 manifest["irradiance_range"] = list(info.irradiance_range)
             manifest.pop("error", None)
             write_manifest(folder, manifest)
