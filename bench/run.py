@@ -344,13 +344,13 @@ class KalmanCase(Case):
     """Kalman filter over blocks (nuc_warp/kalman.py), per frame: the
     statistical method's per-frame part (shifted Welford moments plus the
     correction, 16 frames per ``process`` call) and, every 4 calls, the block
-    end of the default block L = 64: the per-pixel predict/update
-    (kernels/kalman.py) and the device-side count of invalid pixels, its cost
-    amortised into the per-frame time. Bytes per pixel and frame: y read and
-    x written (8) plus the block end's state traffic over the 64 frames
-    (reads shift, mean, m2, a, b and P's 3 entries, writes a, b, P, g, o,
-    invalid, mean, m2, then reads invalid to count it: 76 B / 64); the state
-    of each 16-frame run (28 B / 16) is not counted, as in block_stats.
+    end of the default block L = 64: the per-pixel predict/update with the
+    count of invalid pixels fused in (kernels/kalman.py), its cost amortised
+    into the per-frame time. Bytes per pixel and frame: y read and x written
+    (8) plus the block end's state traffic over the 64 frames (reads shift,
+    mean, m2, a, b and P's 3 entries, writes a, b, P, g, o, invalid: 60 B /
+    64); the state of each 16-frame run (28 B / 16, 20 B at a block's first
+    run, which does not read the moments) is not counted, as in block_stats.
 
     The NumPy step does a whole block per call (64 frames of the same 16 as
     the Warp step, cycled; its time is reported per frame): per frame the
@@ -364,7 +364,7 @@ class KalmanCase(Case):
     frames_per_call = 16
     numpy_frames_per_call = 64
     calls_per_period = 4  # block // frames_per_call
-    bytes_per_pixel = 8 + 76 / 64
+    bytes_per_pixel = 8 + 60 / 64
     t_min, t_max = 0.2, 0.8
 
     def __init__(self, device, batch, height, width, rng):

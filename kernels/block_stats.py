@@ -48,16 +48,20 @@ def accumulate_moments(
         shift: the block's first sample per pixel, float32 (B*H*W,), set
             when count == 1.
         mean, m2: running mean of y - shift and sum of squared deviations,
-            float32 (B*H*W,), updated in place (zero at the block start).
+            float32 (B*H*W,), updated in place; not read when count == 1
+            (the block starts from zero: the block end need not reset them).
         corrected: output frames, same layout as ``frames``.
     """
     p = wp.tid()
     n_pix = gain.shape[0]
-    if count == 1.0:
+    m = float(0.0)
+    q = float(0.0)
+    if count == 1.0:  # a new block: the moments start from zero (the last block's are not read)
         shift[p] = frames[frame_offset + p]
+    else:
+        m = mean[p]
+        q = m2[p]
     s = shift[p]
-    m = mean[p]
-    q = m2[p]
     g = gain[p]
     o = offset[p]
     for t in range(num_frames):
@@ -91,8 +95,10 @@ def finish_block(
     offset: wp.array(dtype=wp.float32),
     estimated: wp.array(dtype=wp.int32),
     invalid: wp.array(dtype=wp.int32),
+    slot: int,
+    invalid_counts: wp.array(dtype=wp.int32),
 ):
-    """Turn a block's moments into (a, b) and the correction; resets the moments.
+    """Turn a block's moments into (a, b) and the correction, and count its invalid pixels.
 
     Args:
         count: frames in the block (>= 2).
@@ -103,7 +109,7 @@ def finish_block(
         min_gain: the smallest a accepted as valid.
         smoothing: s in [0, 1): a <- s*a_previous + (1 - s)*a_block (same for b).
         shift, mean, m2: block moments (see ``accumulate_moments``), float32
-            (B*H*W,); mean and m2 zeroed on return.
+            (B*H*W,).
         detector_gain, detector_offset: a, b, float32 (B*H*W,), in/out.
         gain, offset: the correction g = 1/a, o = -b/a, float32 (B*H*W,), out.
         estimated: int32 (B*H*W,), in/out: 1 once a pixel has had a valid
@@ -111,6 +117,9 @@ def finish_block(
         invalid: int32 (B*H*W,), out: 1 where this block gave no valid gain (variance
             not above the noise: dead, saturated or static pixels), which keep
             the previous estimate; 0 elsewhere.
+        slot, invalid_counts: invalid_counts[slot + image] += the image's
+            invalid pixels (int32; slot = block * B). Only invalid pixels add
+            (few: dead, saturated or static ones), so the atomics rarely collide.
     """
     p = wp.tid()
     image = p // image_pixels
@@ -137,8 +146,8 @@ def finish_block(
     gain[p] = 1.0 / a
     offset[p] = -b / a
     invalid[p] = bad
-    mean[p] = 0.0
-    m2[p] = 0.0
+    if bad != 0:
+        wp.atomic_add(invalid_counts, slot + image, 1)
 
 
 # The CPU path of accumulate_moments: one thread per image, C++ loops that
@@ -151,9 +160,9 @@ ACCUMULATE_IMAGE_CPP = r"""
     float* __restrict s = shift.data + base;
     float* __restrict m = mean.data + base;
     float* __restrict q = m2.data + base;
-    if (count == 1.0f) {
+    if (count == 1.0f) {  // a new block: the moments start from zero
         const float* __restrict y = frames.data + frame_offset + base;
-        for (long p = 0; p < n; ++p) s[p] = y[p];
+        for (long p = 0; p < n; ++p) { s[p] = y[p]; m[p] = 0.0f; q[p] = 0.0f; }
     }
     // tiles of pixels, all frames of the run per tile: the state of a tile
     // stays in L1 across the frames
@@ -226,9 +235,11 @@ def accumulate_moments_image(
 # the same code runs (and is tested) on the CPU backend.
 ACCUMULATE_X4_CPP = VECTOR_CPP + r"""
     const long p = 4 * (long)thread, n_pix = gain.shape[0];
+    // a new block (count == 1): the moments start from zero, the last block's are not read
+    F4 m = {{0.0f, 0.0f, 0.0f, 0.0f}}, q = m;
     if (count == 1.0f) *reinterpret_cast<F4*>(shift.data + p) = ld(frames.data + frame_offset + p);
+    else { m = ld(mean.data + p); q = ld(m2.data + p); }
     const F4 s = ld(shift.data + p), g = ld(gain.data + p), o = ld(offset.data + p);
-    F4 m = ld(mean.data + p), q = ld(m2.data + p);
     for (int t = 0; t < num_frames; ++t) {
         const long k = frame_offset + (long)t * n_pix + p;
         const F4 y = ld(frames.data + k);
@@ -285,54 +296,3 @@ def accumulate_moments_x4(
     % 4 == 0 (nuc_warp.variants.strips_fit)."""
     accumulate_x4_cpp(frames, frame_offset, num_frames, count, gain, offset, write_corrected, wp.tid(), shift, mean,
                       m2, corrected)
-
-
-@wp.kernel
-def count_invalid(
-    invalid: wp.array(dtype=wp.int32),
-    image_pixels: int,
-    slot: int,
-    counts: wp.array(dtype=wp.int32),
-):
-    """Add each image's invalid pixels of a finished block to its count, on
-    the device (no host round trip at a block end). Launch over B*H*W.
-
-    Args:
-        invalid: int32 (B*H*W,), 1 where the block gave no valid estimate.
-        image_pixels: H*W.
-        slot: index in ``counts`` of the block's first image (block * B).
-        counts: int32, zero before the block's launch; counts[slot + image]
-            += invalid pixels of the image. Only invalid pixels add (few:
-            dead, saturated or static ones), so the atomics rarely collide.
-    """
-    p = wp.tid()
-    if invalid[p] != 0:
-        wp.atomic_add(counts, slot + p // image_pixels, 1)
-
-
-# The CPU path of count_invalid: a C++ loop over the image that clang
-# vectorises (a Warp loop runs scalar, 4x slower).
-COUNT_IMAGE_CPP = r"""
-    const long n = (long)image_pixels;
-    const int* __restrict v = invalid.data + (long)image * n;
-    int total = 0;
-    for (long p = 0; p < n; ++p) total += v[p];
-    counts.data[slot + image] += total;
-"""
-
-
-@wp.func_native(COUNT_IMAGE_CPP)
-def count_image_cpp(invalid: wp.array(dtype=wp.int32), image_pixels: int, slot: int, image: int,
-                    counts: wp.array(dtype=wp.int32)): ...
-
-
-@wp.kernel
-def count_invalid_image(
-    invalid: wp.array(dtype=wp.int32),
-    image_pixels: int,
-    slot: int,
-    counts: wp.array(dtype=wp.int32),
-):
-    """``count_invalid`` with one thread per image (a loop over its pixels);
-    launch over B, on the CPU."""
-    count_image_cpp(invalid, image_pixels, slot, wp.tid(), counts)

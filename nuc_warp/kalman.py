@@ -188,14 +188,15 @@ class KalmanEstimator(StatisticalEstimator):
         return {**super().image_parameters(image), "phi": self.phi[image].tolist(), "q": self.q[image].tolist(),
                 "mean": self.mean_x[image].tolist()}
 
-    def launch_block_end(self, n: float) -> None:
-        """Predict and update at the end of a block of ``n`` frames (the
-        kernel alone; ``_finish_block`` adds the counts and the observers)."""
+    def launch_block_end(self, n: float, slot: int) -> None:
+        """Predict and update at the end of a block of ``n`` frames, counting
+        the invalid pixels in ``slot`` (the kernel alone; ``_finish_block``
+        adds the observers)."""
         wp.launch(kalman_kernels.update_kalman_block, self.num_pixels,
-                  inputs=[n, self.height * self.width, self.range_min, self.range_max, self.noise_var,
+                  inputs=[1.0 / n, 1.0 / (n - 1.0), self.height * self.width, self.range_min, self.range_max, self.noise_var,
                           self.min_gain, int(self.correction == "predicted"), self.model, self.shift, self.mean, self.m2],
                   outputs=[self.detector_gain, self.detector_offset, self.p_aa, self.p_ab, self.p_bb, self.gain,
-                           self.offset, self.invalid], device=self.device)
+                           self.offset, self.invalid, slot, self._invalid_sums], device=self.device)
 
     def covariance(self) -> np.ndarray:
         """P per pixel, float64 (B*H*W, 2, 2)."""

@@ -137,7 +137,7 @@ class StatisticalEstimator(Estimator):
         self.estimated = wp.zeros(n, dtype=wp.int32, device=dev)
         self.invalid = wp.zeros(n, dtype=wp.int32, device=dev)
         # invalid pixels per finished block and image, counted on the device
-        # (``_count_invalid``) in slot k * B + image; the first ``blocks_finished`` blocks are used
+        # (by the block-end kernel) in slot k * B + image; the first ``blocks_finished`` blocks are used
         self._invalid_sums = wp.zeros(INVALID_SLOTS * batch, dtype=wp.int32, device=dev)
         self.blocks_finished = 0
         self.in_block = 0
@@ -184,23 +184,16 @@ class StatisticalEstimator(Estimator):
         sums = self._invalid_sums.numpy()[:k * self.batch].reshape(k, self.batch).astype(np.int64)
         return list(sums)
 
-    def _count_invalid(self) -> None:
-        """Add the finished block's invalid pixels (``invalid``) per image to
-        its slot of the device counts; grows the slots on the device (no host
-        round trip, a CUDA graph may capture it)."""
+    def _invalid_slot(self) -> int:
+        """The finished block's first slot (block * B) in the device counts,
+        which the block-end kernel adds its invalid pixels to; grows the slots
+        on the device (no host round trip, a CUDA graph may capture it)."""
         slot = self.blocks_finished * self.batch
         if slot + self.batch > self._invalid_sums.shape[0]:
             grown = wp.zeros(2 * self._invalid_sums.shape[0], dtype=wp.int32, device=self.device)
             wp.copy(grown, self._invalid_sums, count=self._invalid_sums.shape[0])
             self._invalid_sums = grown
-        image_pixels = self.height * self.width
-        if self.device.is_cpu:
-            wp.launch(block_kernels.count_invalid_image, self.batch, inputs=[self.invalid, image_pixels, slot],
-                      outputs=[self._invalid_sums], device=self.device)
-        else:
-            wp.launch(block_kernels.count_invalid, self.num_pixels, inputs=[self.invalid, image_pixels, slot],
-                      outputs=[self._invalid_sums], device=self.device)
-        self.blocks_finished += 1
+        return slot
 
     @property
     def lookahead(self) -> int:
@@ -267,20 +260,21 @@ class StatisticalEstimator(Estimator):
         n = float(self.in_block)
         if self.t_min is None:
             self.set_range(*self._estimate_range(n))
-        self.launch_block_end(n)
-        self._count_invalid()
+        self.launch_block_end(n, self._invalid_slot())
+        self.blocks_finished += 1
         self.last_block_frames = int(n)  # L of the sample being notified (the last block may be shorter)
         self.in_block = 0
         self._notify()
 
-    def launch_block_end(self, n: float) -> None:
-        """The block-end kernel on the moments of ``n`` frames (no host work:
-        ``_finish_block`` adds the counts and the observers)."""
+    def launch_block_end(self, n: float, slot: int) -> None:
+        """The block-end kernel on the moments of ``n`` frames, counting the
+        invalid pixels in ``slot`` (no host work: ``_finish_block`` adds the
+        observers)."""
         wp.launch(block_kernels.finish_block, self.num_pixels,
                   inputs=[n, self.height * self.width, self.range_min, self.range_max, self.noise_var,
                           self.min_gain, self.smoothing, self.shift, self.mean, self.m2],
                   outputs=[self.detector_gain, self.detector_offset, self.gain, self.offset, self.estimated,
-                           self.invalid], device=self.device)
+                           self.invalid, slot, self._invalid_sums], device=self.device)
 
     def _estimate_range(self, n: float) -> tuple:
         """(t_min, t_max) of each image, float64 (B,), from its own moments of
