@@ -192,7 +192,7 @@ class KalmanEstimator(StatisticalEstimator):
         """Predict and update at the end of a block of ``n`` frames, counting
         the invalid pixels in ``slot`` (the kernel alone; ``_finish_block``
         adds the observers)."""
-        wp.launch(kalman_kernels.update_kalman_block, self.num_pixels,
+        wp.launch(kalman_kernels.update_kalman_block, kalman_kernels.launch_size(self.num_pixels),
                   inputs=[1.0 / n, 1.0 / (n - 1.0), self.height * self.width, self.range_min, self.range_max, self.noise_var,
                           self.min_gain, int(self.correction == "predicted"), self.model, self.shift, self.mean, self.m2],
                   outputs=[self.detector_gain, self.detector_offset, self.p_aa, self.p_ab, self.p_bb, self.gain,

@@ -3,6 +3,7 @@ the observation noise vs a Monte Carlo, the P- -> infinity limit."""
 
 import numpy as np
 import pytest
+import warp as wp
 
 from nuc_warp import InputError, StatisticalEstimator
 from nuc_warp.estimator import collect_history, to_device_frames
@@ -58,6 +59,44 @@ def test_kernel_matches_numpy_reference_over_30_blocks(device):
     assert (p[:, 0, 0] > 0).all() and (np.linalg.det(p) > 0).all()
     # the filter beats the block estimate vs the truth
     assert np.abs(got_a[5:] - sim.gain[5:].reshape(25, -1)).mean() < 0.05
+
+
+def test_kernel_tail_and_images_across_a_thread_match_the_reference(device):
+    # 3 images of 5x7: 105 pixels (not a multiple of the kernel's 4 per thread) and
+    # threads whose 4 pixels belong to two images with different ranges and models
+    frames = drift_sequence(blocks=4, height=15, width=7)[1]
+    frames[:, 5:10] = 0.8 * frames[:, 5:10] + 0.1  # image 1: another range
+    t_min, t_max = np.array([T_MIN, 0.8 * T_MIN + 0.1, T_MIN]), np.array([T_MAX, 0.8 * T_MAX + 0.1, T_MAX])
+    phis = [PHI, ((0.8, 0.0), (0.0, 0.7)), PHI]
+    qs = [true_q(0.02), true_q(0.03), true_q(0.01)]
+    est = KalmanEstimator(3, 5, 7, device, phi=phis, q=qs, mean=(1.0, 0.05), block=100, t_min=t_min, t_max=t_max,
+                          noise_var=NOISE**2)
+    history = collect_history(est)
+    est.process(to_device_frames(frames.reshape(-1, 3, 5, 7), device))
+    got_a = np.array([h[0].reshape(3, -1) for h in history])
+    for k in range(3):
+        rows = slice(5 * k, 5 * k + 5)
+        ref = kalman_filter(frames[:, rows].reshape(frames.shape[0], -1), 100, phis[k], qs[k], (1.0, 0.05), t_min[k],
+                            t_max[k], NOISE**2)
+        np.testing.assert_allclose(got_a[:, k], ref[:, :, 0], rtol=0, atol=1e-5)
+
+
+def test_misaligned_state_takes_the_scalar_path_with_the_same_result(device):
+    # state arrays that are views 4 bytes into their buffer: no 16-byte access,
+    # the same arithmetic pixel by pixel, so the same bits
+    frames = to_device_frames(drift_sequence(blocks=3)[1], device)
+    common = dict(phi=PHI, q=true_q(0.02), mean=(1.0, 0.05), block=100, t_min=T_MIN, t_max=T_MAX, noise_var=NOISE**2)
+    aligned, shifted = (KalmanEstimator(1, 16, 20, device, **common) for _ in range(2))
+    for name in KalmanEstimator.state_arrays:
+        arr = getattr(shifted, name)
+        view = wp.zeros(arr.shape[0] + 1, dtype=arr.dtype, device=arr.device)[1:]
+        wp.copy(view, arr)
+        assert view.ptr % 16 != 0
+        setattr(shifted, name, view)
+    for est in (aligned, shifted):
+        est.process(frames)
+    for name in ("detector_gain", "detector_offset", "p_aa", "p_ab", "p_bb", "gain", "offset"):
+        np.testing.assert_array_equal(getattr(shifted, name).numpy(), getattr(aligned, name).numpy(), err_msg=name)
 
 
 def test_infinite_prior_returns_the_statistical_estimate(device):
