@@ -249,12 +249,14 @@ def correct_group(task: dict) -> dict:
     options = dict(task["options"])
     members = task["members"]
     results = [None] * len(members)
-    ready, markers = [], []  # (index, reader, marker, rerun); the markers this task made
+    ready, markers, made = [], [], []  # (index, reader, marker, rerun); the markers and folders this task made
     progress = _Progress(get_worker(), task["topic"], task["key"]) if task["progress"] else False
     seconds, device = 0.0, "-"
     try:
         for i, m in enumerate(members):
             try:
+                if not os.path.isdir(m["folder"]):
+                    made.append(m["folder"])
                 marker, rerun = _claim(m["folder"], task["token"])
                 markers.append(marker)
                 reader = open_sequence(m["input"], **task["input_options"])
@@ -291,6 +293,9 @@ def correct_group(task: dict) -> dict:
         for marker in markers:
             if os.path.exists(marker):
                 os.remove(marker)
+        for folder in made:  # a member that failed before writing anything leaves no empty folder
+            if os.path.isdir(folder) and not os.listdir(folder):
+                os.rmdir(folder)
 
 
 def _claim(folder: str, token: str) -> tuple:

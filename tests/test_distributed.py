@@ -99,7 +99,7 @@ def test_bad_input_fails_alone(scheduler, inputs, tmp_path, capsys):
         m = manifest(out_dir / name)
         assert m["status"] == "complete" and m["frames_written"] == m["frames_in"]
     assert manifest(out_dir)["status"] == "incomplete"
-    assert not os.path.exists(out_dir / "nan" / "frame_000000.exr")
+    assert not os.path.exists(out_dir / "nan")  # failed at its input check: no empty folder left
 
 
 def kill_worker_when_checkpointed(scheduler, folder, key_part):
@@ -292,8 +292,8 @@ def test_group_member_fails_alone(scheduler, same_shape, tmp_path, capsys):
     assert failed[0].startswith("nan: failed") and "non-finite" in failed[0]
     assert failed[1].startswith("r: failed") and "frame_000003.exr" in failed[1]
     assert (tmp_path / "out" / "r" / "frame_000003.exr").read_text() == "not ours"
-    for name in ("nan", "r"):
-        assert not [n for n in os.listdir(tmp_path / "out" / name) if n.startswith(".nuc-warp")]  # no marker left
+    assert not os.path.exists(tmp_path / "out" / "nan")  # failed at its input check: no empty folder left
+    assert not [n for n in os.listdir(tmp_path / "out" / "r") if n.startswith(".nuc-warp")]  # no marker left
     for name in "pq":
         assert_same_outputs(tmp_path / "one" / name, tmp_path / "out" / name)
         assert manifest(tmp_path / "out" / name)["batch"]["members"] == [name]  # run again alone
