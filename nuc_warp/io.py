@@ -304,7 +304,22 @@ class RawReader(FrameReader):
         record = np.dtype([("header", f"V{frame_header_bytes}"), ("pixels", sample, (height, width))]) \
             if frame_header_bytes else np.dtype([("pixels", sample, (height, width))])
         self._records = np.memmap(path, dtype=record, mode="r", offset=header_bytes, shape=(num_frames,))
+        if sample.itemsize > 1 and str(dtype)[:1] not in "<>=" and num_frames:
+            self._check_byte_order(path)
         self._init_full_scale(full_scale, bits)
+
+    def _check_byte_order(self, path: str) -> None:
+        """Refuse a file whose first frame is noise-like in the byte order read
+        (no prefix: little-endian) but smooth in the other: a big-endian file
+        read as little-endian, or the reverse. An explicit '<' or '>' skips it."""
+        first = np.asarray(self._records["pixels"][0])
+        native, swapped = _roughness(first), _roughness(first.byteswap())
+        if native > 0.01 and swapped * 8 < native:
+            other = ">" + self.dtype.str[1:] if self.dtype.byteorder != ">" else "<" + self.dtype.str[1:]
+            raise InputError(
+                f"{path}: the samples look byte-swapped: read as '{self.dtype.str}' the first frame is noise "
+                f"(neighbour differences {native:.0%} of its level), as '{other}' smooth ({swapped:.2%}); "
+                f"give --dtype '{other}' (or '{self.dtype.str}' to read it as it is)")
 
     def read_counts(self, start, stop):
         return self._records["pixels"][start:stop]
@@ -466,6 +481,17 @@ def open_sequence(path: str, *, shape: tuple | None = None, dtype: str | None = 
         f"{path}: unknown format '{ext or '(no extension)'}': expected .npy, raw ({', '.join(RAW_EXTENSIONS)} "
         f"or --shape H W), multi-page TIFF, or an image pattern/directory ({', '.join(IMAGE_EXTENSIONS)})"
     )
+
+
+def _roughness(frame: np.ndarray) -> float:
+    """Median |difference| of neighbouring samples over the median |sample|
+    of a frame's finite samples (inf where it has too few or a zero level):
+    ~1e-3 for an IR image, ~1 for bytes read in the wrong order."""
+    x = frame.astype(np.float64).ravel()
+    d = np.abs(np.diff(x))
+    d, x = d[np.isfinite(d)], x[np.isfinite(x)]
+    level = np.median(np.abs(x)) if x.size >= 16 else 0.0
+    return float(np.median(d) / level) if level > 0 and d.size else float("inf")
 
 
 def _raw_dtype(dtype: str) -> str:

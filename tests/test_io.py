@@ -213,3 +213,26 @@ def test_a_file_that_is_not_npy_is_named_as_such(tmp_path):
         open_sequence(str(path))
     np.save(path, np.zeros((2, 3, 4), np.uint16))
     assert open_sequence(str(path)).num_frames == 2
+
+
+@pytest.mark.parametrize("kind", ["lepton counts", "kelvin"])
+def test_raw_in_the_other_byte_order_is_an_error(tmp_path, kind):
+    """A big-endian file read with the default order (``u2``/``f4``: little-endian)
+    is refused with the --dtype to give; the right or an explicit order reads."""
+    if kind == "kelvin":
+        rng = np.random.default_rng(3)
+        frames = (300.0 + np.cumsum(rng.normal(0, 0.05, (3, 24, 32)), axis=2)).astype(np.float32)
+        code = "f4"
+    else:
+        frames = np.load(shared_data("lepton_static_160x120.npy"))[:3].astype(np.uint16)
+        code = "u2"
+    shape = frames.shape[1:]
+    big, little = tmp_path / "big.raw", tmp_path / "little.raw"
+    frames.astype(">" + code).tofile(big)
+    frames.astype("<" + code).tofile(little)
+    with pytest.raises(InputError, match=rf"big\.raw: the samples look byte-swapped: .*give --dtype '>{code[0]}"):
+        open_sequence(str(big), shape=shape, dtype=code)
+    for path, dtype in ((big, ">" + code), (little, code), (little, "<" + code)):
+        np.testing.assert_array_equal(open_sequence(str(path), shape=shape, dtype=dtype).read_counts(0, 3), frames)
+    # an explicit order is read as told, even where it looks wrong
+    assert open_sequence(str(big), shape=shape, dtype="<" + code).shape == frames.shape
