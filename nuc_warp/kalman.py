@@ -74,6 +74,16 @@ def check_models(phi, q, mean, batch: int) -> tuple:
     return tuple(np.stack(v) for v in zip(*models))
 
 
+def pack_model(phi, q, mean) -> np.ndarray:
+    """The block-end kernel's model array of B models, float64 (B, MODEL_SIZE):
+    phi (B, 2, 2), q (B, 2, 2), mean (B, 2) -> phi_aa, phi_ab, phi_ba, phi_bb,
+    q_aa, q_ab, q_bb, m_a, m_b per row."""
+    phi, q, mean = (np.asarray(v, dtype=np.float64) for v in (phi, q, mean))
+    batch = phi.shape[0]
+    return np.ascontiguousarray(np.concatenate([phi.reshape(batch, 4), q[:, [0, 0, 1], [0, 1, 1]],
+                                                mean.reshape(batch, 2)], axis=1))
+
+
 def diagonal_model(sigma, alpha: float, beta: float) -> tuple:
     """The uncorrelated model of Torres & Hayat: Phi = diag(alpha, beta),
     Q = diag((1 - alpha^2) s_a^2, (1 - beta^2) s_b^2) from the variances in sigma."""
@@ -171,8 +181,7 @@ class KalmanEstimator(StatisticalEstimator):
         for target, values in ((self.detector_gain, ma), (self.detector_offset, mb), (self.gain, 1.0 / ma),
                                (self.offset, -mb / ma)):
             wp.copy(target, per_pixel(values))
-        packed = np.concatenate([self.phi.reshape(batch, 4), self.q[:, [0, 0, 1], [0, 1, 1]], self.mean_x], axis=1)
-        self.model = wp.array(np.ascontiguousarray(packed), dtype=wp.float64, device=dev)
+        self.model = wp.array(pack_model(self.phi, self.q, self.mean_x), dtype=wp.float64, device=dev)
 
     @property
     def parameters(self) -> dict:
