@@ -106,9 +106,12 @@ def _add_estimator_options(p, block_default: int):
 def _add_kalman_options(p):
     """The Kalman filter's model options, for ``correct`` and ``model``."""
     kf = p.add_argument_group("kalman (also reads the statistical options but --smoothing)")
-    kf.add_argument("--model-from", default="self", metavar="self|REPORT.json",
-                    help="self (default): a first pass of the statistical estimator fits the model (eiv); or the "
-                         "report.json of nuc-warp model")
+    kf.add_argument("--model-from", default="self", metavar="self|adaptive|REPORT.json",
+                    help="self (default): a first pass of the statistical estimator fits the model (eiv); adaptive: "
+                         "one pass, the filter refits it every --adapt-every blocks; or the report.json of "
+                         "nuc-warp model")
+    kf.add_argument("--adapt-every", type=int, metavar="N",
+                    help="with --model-from adaptive: blocks between two refits of the model (default 8)")
     kf.add_argument("--model-method", help="with --model-from REPORT.json: whose fit [statistical]")
     kf.add_argument("--kalman-model", choices=["generalized", "diagonal"], default="generalized",
                     help="the fitted model: full Phi, or Phi = diag(alpha, beta) (default generalized)")
@@ -258,7 +261,8 @@ def method_parameters(args, full_scale: float | None = None, method: str | None 
     if method == "kalman":
         return {"block": args.block, "t_min": args.tmin, "t_max": args.tmax, "noise_var": noise_var,
                 "causal": not args.noncausal, "model_from": args.model_from, "kalman_model": args.kalman_model,
-                "model_method": args.model_method, "correction": args.kalman_correction, "phi": args.phi, "q": args.q, "mean": args.mean}
+                "model_method": args.model_method, "correction": args.kalman_correction, "phi": args.phi, "q": args.q, "mean": args.mean,
+                "adapt_every": args.adapt_every}
     return {"block": args.block, "t_min": args.tmin, "t_max": args.tmax, "noise_var": noise_var,
             "smoothing": args.smoothing, "causal": not args.noncausal}
 
@@ -288,6 +292,7 @@ _METHOD_OPTIONS = {
     "model_from": ("--model-from", ("kalman",)), "kalman_model": ("--kalman-model", ("kalman",)),
     "model_method": ("--model-method", ("kalman",)), "kalman_correction": ("--kalman-correction", ("kalman",)),
     "phi": ("--phi", ("kalman",)), "q": ("--q", ("kalman",)), "mean": ("--mean", ("kalman",)),
+    "adapt_every": ("--adapt-every", ("kalman",)),
 }
 
 

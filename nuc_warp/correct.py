@@ -171,8 +171,11 @@ def make_estimator(method: str, batch: int, height: int, width: int, device, **p
     """An estimator by name (``lms``, ...) with its parameters."""
     if method not in ESTIMATORS:
         raise InputError(f"unknown method '{method}': expected one of {', '.join(sorted(ESTIMATORS))}")
+    cls = ESTIMATORS[method]
+    if method == "kalman" and "adapt_every" in params:  # --model-from adaptive (kalman.resolve_parameters)
+        from .kalman_adaptive import AdaptiveKalmanEstimator as cls
     try:
-        return ESTIMATORS[method](batch, height, width, device, **params)
+        return cls(batch, height, width, device, **params)
     except TypeError as exc:
         raise InputError(f"bad parameter for method '{method}': {exc}") from None
 
@@ -197,6 +200,7 @@ class SequenceSummary:
     pixel_type_reason: str = ""  # why float was chosen by default ("" when given)
     clamped_pixels: int = 0  # half output: pixels clamped to +-HALF_MAX
     irradiance_range: list | None = None  # statistical, kalman: [Tmin, Tmax] of this sequence (given or estimated)
+    kalman_model: dict | None = None  # --model-from adaptive: the model in force at the end and its refits
 
 
 @dataclass
@@ -235,6 +239,10 @@ class CorrectionSummary:
             pixels = f"; float EXR ({s.pixel_type_reason})" if s.pixel_type_reason else ""
             clamped = f"; {s.clamped_pixels} pixel(s) clamped to the half range +-{HALF_MAX:g}" \
                 if s.clamped_pixels else ""
+            if s.kalman_model is not None:
+                failed = s.kalman_model["refit_failures"]
+                note += (f"; kalman model refitted {s.kalman_model['refits']} time(s)"
+                         + (f", {failed} refit(s) failed and kept the model" if failed else ""))
             warnings = ""
             # e.g. --tmin/--tmax that miss the data; a flat raw sequence (roughness 0) has nothing to compare
             if s.roughness_raw > 0 and s.roughness_corrected > ROUGHER_WARNING * s.roughness_raw:
@@ -569,6 +577,9 @@ def _correct_group(readers, writers, estimator, chunk_frames, units, summary, ba
         if t_min is not None:  # this sequence's own range (the statistical and Kalman methods)
             infos[b].irradiance_range = [float(t_min[b]), float(t_max[b])]
             extra["nucwarp:irradiance_range"] = infos[b].irradiance_range
+        if hasattr(estimator, "adaptive_model"):  # the adaptive Kalman filter's model at the end
+            infos[b].kalman_model = estimator.adaptive_model(b)
+            extra["nucwarp:kalman_model"] = infos[b].kalman_model
         planes, channels = [gain[b], offset[b] * scales[b]], ["gain", "offset"]
         if invalid is not None:
             planes.append(invalid[b].astype(np.float32))

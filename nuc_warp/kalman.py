@@ -309,7 +309,10 @@ def _fit_image(acc, noise, kind, estimator, where) -> tuple:
 def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 32) -> dict:
     """The KalmanEstimator keywords from the CLI's parameters: ``phi``, ``q``,
     ``mean`` given (all three), ``model_from`` a ``nuc-warp model`` report.json
-    (``model_from_report``), or ``model_from="self"``: the first pass
+    (``model_from_report``), ``model_from="adaptive"``: the keywords of
+    ``AdaptiveKalmanEstimator`` (``adapt_every``, ``kind``; no first pass; the
+    driver's ``make_estimator`` builds that class when ``adapt_every`` is
+    there), or ``model_from="self"``: the first pass
     (``fit_self_model``) over the readers (one batch of the same shape) with
     ``kalman_model`` generalized or diagonal: one model and irradiance range
     per reader, each from that sequence alone; its range is kept for the
@@ -320,6 +323,10 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
     model_from = params.pop("model_from", "self") or "self"
     kind = params.pop("kalman_model", "generalized") or "generalized"
     phi, q, mean = params.pop("phi", None), params.pop("q", None), params.pop("mean", None)
+    adapt_every = params.pop("adapt_every", None)
+    if adapt_every is not None and model_from != "adaptive":
+        raise InputError("--adapt-every is the refit interval of --model-from adaptive: drop it or give "
+                         "--model-from adaptive")
     given = [v is not None for v in (phi, q, mean)]
     if any(given):
         if not all(given):
@@ -334,6 +341,15 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
                              "choose otherwise: drop one or the other")
         params.pop("model_method", None)
         return {**params, "phi": phi, "q": q, "mean": mean, "model_source": "given"}
+    if model_from == "adaptive":  # one pass: the filter refits its own model (nuc_warp/kalman_adaptive.py)
+        from .kalman_adaptive import ADAPT_EVERY
+
+        if params.pop("model_method", None) is not None:
+            raise InputError("--model-method chooses the fit of a --model-from REPORT.json, not of --model-from "
+                             "adaptive: drop it or give the report")
+        if kind not in MODELS:
+            raise InputError(f"--kalman-model must be one of {', '.join(MODELS)}, got '{kind}'")
+        return {**params, "adapt_every": ADAPT_EVERY if adapt_every is None else adapt_every, "kind": kind}
     if model_from != "self":
         method = params.pop("model_method", None)
         return {**params, **model_from_report(model_from, kind, method, params,

@@ -32,7 +32,7 @@ import numpy as np
 import warp as wp
 
 from .errors import InputError
-from .kalman import MODELS, KalmanEstimator, _fit_image, check_model, pack_model
+from .kalman import MODELS, KalmanEstimator, _fit_image, check_model, pack_model, stationary_model_covariance
 from .kernels import block_stats as block_kernels
 from .kernels import correlation as correlation_kernels
 from .kernels import mat22 as mat22_kernels
@@ -206,7 +206,8 @@ class AdaptiveKalmanEstimator(KalmanEstimator):
 
     def _finish_block(self) -> None:
         super()._finish_block()
-        if self.blocks_finished % self.adapt_every == 0:
+        # counted on the history (in the state: a resumed run refits at the same blocks)
+        if self.history.count % self.adapt_every == 0:
             self.refit()
 
     def finish(self) -> None:
@@ -234,6 +235,7 @@ class AdaptiveKalmanEstimator(KalmanEstimator):
                 with np.errstate(all="ignore"):
                     phi, q, mean, _ = _fit_image(acc, image_noise, self.kind, self.fit_estimator, "")
                 phi, q, mean = check_model(phi, q, mean)
+                stationary_model_covariance(phi, q)  # raises unless stable (_fit_image checks it too)
             except (InputError, np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
                 self.refit_failures[k] += 1
                 self.last_failure[k] = f"block {count}: {exc}"

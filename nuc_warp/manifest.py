@@ -482,6 +482,8 @@ class GroupRecord:
                             invalid_pixels=info.invalid_pixels)
             if info.irradiance_range is not None:  # the statistical and Kalman methods
                 manifest["irradiance_range"] = list(info.irradiance_range)
+            if getattr(info, "kalman_model", None) is not None:  # --model-from adaptive: the model at the end
+                manifest["kalman_model"] = dict(info.kalman_model)
             manifest.pop("error", None)
             write_manifest(folder, manifest)
         if os.path.exists(self.checkpoint_path):

@@ -31,6 +31,8 @@ METHODS = {
     "kalman": ("kalman", {"block": 16, "phi": [0.9, -0.3, 0.1, 0.8], "q": [1e-4, 0.0, 1e-4], "mean": [1.0, 0.0]},
                ["--block", "16", "--phi", "0.9", "-0.3", "0.1", "0.8", "--q", "1e-4", "0", "1e-4", "--mean", "1", "0"]),
     "kalman-self": ("kalman", {"block": 12, "model_from": "self"}, ["--block", "12"]),
+    "kalman-adaptive": ("kalman", {"block": 12, "model_from": "adaptive", "adapt_every": 3},
+                        ["--block", "12", "--model-from", "adaptive", "--adapt-every", "3"]),
 }
 
 
@@ -98,9 +100,9 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-@pytest.mark.parametrize("case", ["lms", "gated", "rls", "statistical", "noncausal", "lms-batch"])
+@pytest.mark.parametrize("case", ["lms", "gated", "rls", "statistical", "noncausal", "lms-batch", "kalman-adaptive"])
 def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
-    method, params, options = METHODS[case.split("-")[0]]
+    method, params, options = METHODS[case if case in METHODS else case.split("-")[0]]
     inputs = [write_sequence(tmp_path / "a.npy", KILLED_FRAMES, seed=1)]
     if case.endswith("batch"):
         inputs.append(write_sequence(tmp_path / "b.npy", KILLED_FRAMES, seed=2))
@@ -141,10 +143,12 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
         assert_same_outputs(folder, ref)
         m = manifest(folder)
         assert m["status"] == "complete" and m["frames_written"] == KILLED_FRAMES and m["checkpoint"] is None
+        assert m.get("kalman_model") == manifest(ref).get("kalman_model")  # adaptive: the model at the end
     assert not os.path.exists(out / checkpoint_name(0))
 
 
-@pytest.mark.parametrize("case", ["lms", "rls", "statistical", "noncausal", "kalman", "kalman-self"])
+@pytest.mark.parametrize("case", ["lms", "rls", "statistical", "noncausal", "kalman", "kalman-self",
+                                  "kalman-adaptive"])
 def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, device, case):
     method, params, _ = METHODS[case]
     path = write_sequence(tmp_path / "s.npy", 72, shape=(8, 16))
@@ -174,6 +178,13 @@ def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, device, ca
     correct_sequences([open_sequence(path, bits=14)], str(tmp_path / "ref"), **kw)
     assert_same_outputs(out, tmp_path / "ref", device)
     assert manifest(out)["status"] == "complete"
+    if case == "kalman-adaptive":  # the refits of the resumed run are those of the uninterrupted one
+        got, want = manifest(out)["kalman_model"], manifest(tmp_path / "ref")["kalman_model"]
+        assert got["refits"] + got["refit_failures"] == 2 and got["blocks"] in (0, 6)
+        assert {k: v for k, v in got.items() if k not in ("phi", "q", "mean")} == \
+            {k: v for k, v in want.items() if k not in ("phi", "q", "mean")}
+        for key in ("phi", "q", "mean"):
+            np.testing.assert_allclose(got[key], want[key], rtol=1e-6, atol=1e-12)
 
 
 def test_resume_without_a_checkpoint_starts_from_frame_0(tmp_path, monkeypatch):
