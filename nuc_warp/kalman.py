@@ -280,8 +280,9 @@ def _fit_image(acc, noise, kind, estimator, where) -> tuple:
     """(phi, q, mean, q_clipped) of one image from its history's accumulators."""
     from .model import fit_model
 
-    fit = fit_model(acc, estimator, noise=noise if estimator == "eiv" else None)
-    r0, _, _, _ = acc.correlations(estimator if estimator == "eiv" else "centered", "population")
+    fit = fit_model(acc, estimator, noise=noise if estimator == "eiv" else None, pixel_fits=False)
+    # the centred R(0) per pixel (population mean), the fit's own but for the raw estimator
+    r0 = fit["r0"] if estimator in ("eiv", "centered") else acc.correlations("centered", "population")[0]
     if estimator == "eiv":
         r0 = r0 - noise.mean()
     finite = np.isfinite(r0).all(axis=(1, 2))

@@ -38,11 +38,12 @@ from .kernels import correlation as correlation_kernels
 from .kernels import mat22 as mat22_kernels
 from .model import CorrelationAccumulator, StatisticalNoise
 
-# Blocks between two refits. A refit reads ~112 bytes per pixel to the host
-# (R(0), R(1), E[X] and the noise sums) and fits every pixel once (fit_model's
-# per-pixel flags); every 8 blocks keeps it a few per cent of the blocks' own
-# cost (docs/kalman.md), and the first model comes after 8 blocks, enough for
-# the eiv fit of an image's pixels to settle (the fit needs 3).
+# Blocks between two refits. The loss against --model-from self is the N
+# blocks of the statistical method before the first model; the cost a refit
+# (host reads of a few hundred bytes per pixel and NumPy averages: ~0.2 s at 512x640
+# on a 2-core CPU, +0.35 ms per frame at L = 64 every 8 blocks). With 8 the
+# one pass costs less than --model-from self's first pass; docs/kalman.md
+# has the measurements for 4, 8 and 16.
 ADAPT_EVERY = 8
 # The prior's Q and P0 (normalised units^2; a ~ 1, b ~ 0): effectively
 # infinite, the update is the statistical estimate to ~R/PRIOR_VARIANCE.
@@ -218,9 +219,9 @@ class AdaptiveKalmanEstimator(KalmanEstimator):
             self.refit()
 
     def refit(self) -> np.ndarray:
-        """Refit each image's model to the history so far (one host read of
-        the accumulators). Returns a bool (B,): True where the model changed;
-        a failed refit keeps the image's model and is counted."""
+        """Refit each image's model to the history so far (host reads of the
+        accumulators, once per refit). Returns a bool (B,): True where the
+        model changed; a failed refit keeps the image's model and is counted."""
         pixels = self.height * self.width
         count = self.history.count
         self._refit_at = count

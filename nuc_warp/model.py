@@ -153,7 +153,8 @@ def fit_transition(r0: np.ndarray, r1: np.ndarray, mean: np.ndarray, device=None
 
 
 def fit_model(acc: CorrelationAccumulator, estimator: str = "centered", centre: str = "population",
-              max_condition: float = MAX_CONDITION, noise: "StatisticalNoise | None" = None) -> dict:
+              max_condition: float = MAX_CONDITION, noise: "StatisticalNoise | None" = None,
+              pixel_fits: bool = True) -> dict:
     """Per-pixel and array-level fits from an accumulator.
 
     The array-level fit uses the pixel-averaged R(0), R(1) (over pixels whose
@@ -165,10 +166,14 @@ def fit_model(acc: CorrelationAccumulator, estimator: str = "centered", centre: 
             population mean).
         noise: the history's estimation-noise covariance (``StatisticalNoise``);
             required by ``eiv``; otherwise used for ``noise_ratio`` only.
+        pixel_fits: False: no per-pixel fit of ``eiv``'s corrected R(0)
+            ("pixels" is None; the array-level fit is the same): the Kalman
+            filter's model fits need the array-level one only.
 
     Returns:
         {"pixels": fit_transition(...) per pixel, "array": the same for one
-        matrix, "centre": m, "samples": n, "estimator": ..., "centre_mode": ...,
+        matrix, "r0": the per-pixel centred R(0) before any noise removal
+        (N, 2, 2), "centre": m, "samples": n, "estimator": ..., "centre_mode": ...,
         "noise_ratio": (Var e_a / Var a, Var e_b / Var b) of the history
         (signal variance = centred variance minus the noise), or None}
     """
@@ -179,7 +184,7 @@ def fit_model(acc: CorrelationAccumulator, estimator: str = "centered", centre: 
     measured = r0  # centred R(0), noise included
     if estimator == "eiv":
         r0 = r0 - noise_mean
-    pixels = fit_transition(r0, r1, mean, acc.device, max_condition)
+    pixels = fit_transition(r0, r1, mean, acc.device, max_condition) if pixel_fits or estimator != "eiv" else None
     # pixels whose history does not vary; for eiv from the measured R(0): one
     # pixel's R(0) - E[ee'] is often indefinite (the noise dominates its few
     # samples), and leaving those out would bias the array-level average
@@ -199,7 +204,8 @@ def fit_model(acc: CorrelationAccumulator, estimator: str = "centered", centre: 
         total = np.diagonal(r0c[good].mean(axis=0))
         signal = total - e
         ratio = [float(v) for v in np.where(signal > 0, e / np.where(signal > 0, signal, 1.0), np.inf)]
-    return {"pixels": pixels, "array": array, "centre": m, "samples": acc.count, "estimator": estimator,
+    return {"pixels": pixels, "array": array, "r0": measured, "centre": m, "samples": acc.count,
+            "estimator": estimator,
             "centre_mode": "population" if estimator == "eiv" else (centre if estimator == "centered" else "none"),
             "valid_pixels": int(good.sum()), "noise_ratio": ratio}
 

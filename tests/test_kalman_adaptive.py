@@ -31,7 +31,7 @@ def rmse(history, truth, start):
 def test_adaptive_model_is_the_self_fit_and_filters_nearly_as_well(device):
     # slow drift (driving std 0.02, Phi [[0.9, -0.3], [0.1, 0.8]], L = 100), 30 blocks of 32x40.
     # Measured (CPU): gain RMSE vs truth over blocks >= 5: statistical 0.0456, adaptive 0.0291, self-fitted 0.0255;
-    # over blocks >= 8 (after the first refit): 0.0455, 0.0263, 0.0255
+    # over blocks >= 8 (after the first refit): 0.0456, 0.0261, 0.0255
     sim, frames = drift_sequence(height=32, width=40, seed=0)
     fit = fit_self_model([frames], 1, 32, 40, device, **COMMON)
     adaptive = AdaptiveKalmanEstimator(1, 32, 40, device, adapt_every=8, **COMMON)
@@ -61,7 +61,7 @@ def test_adaptive_model_is_the_self_fit_and_filters_nearly_as_well(device):
     after = {name: rmse(h, truth, 8) for name, h in histories.items()}
     assert got["adaptive"] < 0.7 * got["statistical"], got
     assert got["self"] < got["adaptive"] < 1.2 * got["self"], got
-    assert after["adaptive"] < 1.08 * after["self"], after
+    assert after["adaptive"] < 1.05 * after["self"], after
 
 
 def test_batch_images_get_their_own_models_and_estimated_range(device):
