@@ -5,11 +5,22 @@ correction, and with the true model; on the project's simulator (uniform
 irradiance, the drift of nuc_warp/simulate.py) with the project's kernels.
 
     python bench/kalman_eval.py [--out bench/results/kalman_eval.json] [--size H W] [--blocks K] [--seeds N]
+                                [--adapt-every N]
     python bench/kalman_eval.py --timing [--device cpu]
 
 ``--timing``: the Kalman estimator's ``process`` against the statistical
 one's on the same frames (4 blocks of 64 frames of 512x640 after one warm block; medians of 5),
-and the block-end kernels alone (``finish_block`` vs ``update_kalman_block``).
+and the block-end kernels alone (``finish_block`` vs ``update_kalman_block``); the adaptive
+filter's (``--model-from adaptive``: its block end adds the statistical estimate and the history),
+one refit, and its cost per frame with a refit every ADAPT_EVERY blocks; and the first pass of
+``--model-from self`` (``fit_self_model`` over the same frames: statistical pass, history, fit)
+per frame, which the two-pass filter adds to the Kalman pass.
+
+Methods: statistical; kf_true (the true model); kf_diagonal, kf_generalized
+(fitted to the statistical history by the first pass of ``--model-from self``,
+eiv; ``_no_eiv``: centred); kf_adaptive (``--model-from adaptive``: one pass,
+the generalized eiv model refitted every ADAPT_EVERY blocks, the statistical
+method before the first refit).
 
 Per regime (driving std, L) and method, after the burn-in (blocks >= 5):
 - RMSE over pixels and blocks of the filtered (a, b) of each block vs the
@@ -46,6 +57,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from nuc_warp.estimator import collect_history, to_device_frames  # noqa: E402
 from nuc_warp.kalman import KalmanEstimator, fit_self_model  # noqa: E402
+from nuc_warp.kalman_adaptive import ADAPT_EVERY, AdaptiveKalmanEstimator  # noqa: E402
 from nuc_warp.metrics import mean_psnr, one_step_prediction, prediction_mse, roughness, roughness_numpy  # noqa: E402
 from nuc_warp.simulate import simulate_sequence  # noqa: E402
 from nuc_warp.statistical import StatisticalEstimator  # noqa: E402
@@ -90,7 +102,8 @@ def run(est, frames, burn, sim, h, w, model):
     return res
 
 
-def evaluate(drive, block, regime="slow", blocks=30, height=32, width=40, seed=0, burn=5, device="cpu"):
+def evaluate(drive, block, regime="slow", blocks=30, height=32, width=40, seed=0, burn=5, device="cpu",
+             adapt_every=ADAPT_EVERY):
     """{method: {"rmse_a", "rmse_b", "roughness", "psnr", "pred_mse_a", "pred_mse_b", ...}} and the raw
     frames' {"psnr", "roughness"} for one simulated sequence."""
     phi = REGIMES[regime]
@@ -113,6 +126,13 @@ def evaluate(drive, block, regime="slow", blocks=30, height=32, width=40, seed=0
         est = KalmanEstimator(1, height, width, device, phi=p, q=q, mean=m, **common)
         out[name] = run(est, frames, burn, sim, height, width, (p, m))
         out[name]["phi"] = np.asarray(p).reshape(2, 2).tolist()  # a fit's is (1, 2, 2): one per image
+    # one pass, its model refitted every ADAPT_EVERY blocks; at the end it is kf_generalized's, whose
+    # model predicts (pred_var: the mean P- with the model at the end)
+    est = AdaptiveKalmanEstimator(1, height, width, device, adapt_every=adapt_every, **common)
+    p, _, m = models["kf_generalized"]
+    out["kf_adaptive"] = run(est, frames, burn, sim, height, width, (p, m))
+    out["kf_adaptive"]["phi"] = est.phi[0].tolist()
+    out["kf_adaptive"]["refits"] = int(est.refits[0])
     start = burn * block
     raw = {"psnr": mean_psnr(frames[start:], sim.scene[start:]),
            "roughness": float(np.mean(roughness_numpy(frames)))}
@@ -126,12 +146,16 @@ def timing(device="cpu", height=512, width=640, block=64, blocks=4, repeats=5):
     frames = to_device_frames(rng.uniform(0.2, 0.7, (block * blocks, height, width)).astype(np.float32), device)
     common = dict(block=block, t_min=T_MIN, t_max=T_MAX, noise_var=READ_NOISE**2)
     out = {}
-    for name in ("statistical", "kalman"):
+    for name in ("statistical", "kalman", "kalman_adaptive"):
         times = []
         for _ in range(repeats):
-            est = (StatisticalEstimator(1, height, width, device, **common) if name == "statistical" else
-                   KalmanEstimator(1, height, width, device, phi=REGIMES["slow"], q=np.diag([4e-4, 4e-4]),
-                                   mean=MEAN, **common))
+            if name == "statistical":
+                est = StatisticalEstimator(1, height, width, device, **common)
+            elif name == "kalman":
+                est = KalmanEstimator(1, height, width, device, phi=REGIMES["slow"], q=np.diag([4e-4, 4e-4]),
+                                      mean=MEAN, **common)
+            else:  # its per-block accumulation; no refit in these blocks (ADAPT_EVERY > 1 + blocks), timed below
+                est = AdaptiveKalmanEstimator(1, height, width, device, **common)
             est.process(frames[:height * width * block])  # warm: compiled, caches
             wp.synchronize_device(device)
             t = time.perf_counter()
@@ -139,14 +163,32 @@ def timing(device="cpu", height=512, width=640, block=64, blocks=4, repeats=5):
             wp.synchronize_device(device)
             times.append((time.perf_counter() - t) / (block * blocks))
         out[name] = {"seconds_per_frame": float(np.median(times)), "frames_per_s": float(1 / np.median(times))}
-        # the block end alone
+        # the block end alone (the adaptive one: with its statistical estimate and accumulation)
         ends = []
         for _ in range(repeats):
             t = time.perf_counter()
-            est.launch_block_end(float(block))  # the block-end kernel alone
+            est.launch_block_end(float(block), 0)
             wp.synchronize_device(device)
             ends.append(time.perf_counter() - t)
         out[name]["block_end_seconds"] = float(np.median(ends))
+        if name == "kalman_adaptive":  # one refit (host read and fit) and its cost per frame every N blocks
+            refits = []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                est.refit()
+                wp.synchronize_device(device)
+                refits.append(time.perf_counter() - t)
+            out[name]["refit_seconds"] = float(np.median(refits))
+            out[name]["adapt_every"] = ADAPT_EVERY
+            out[name]["seconds_per_frame_with_refits"] = (out[name]["seconds_per_frame"]
+                                                          + out[name]["refit_seconds"] / (ADAPT_EVERY * block))
+    passes = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fit_self_model([frames], 1, height, width, device, **common)
+        wp.synchronize_device(device)
+        passes.append((time.perf_counter() - t) / (block * blocks))
+    out["self_first_pass"] = {"seconds_per_frame": float(np.median(passes))}
     out["shape"] = [height, width]
     out["block"] = block
     return out
@@ -160,6 +202,7 @@ def main():
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--timing", action="store_true", help="time the kalman step against the statistical one")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--adapt-every", type=int, default=ADAPT_EVERY, help="kf_adaptive's refit interval (blocks)")
     args = ap.parse_args()
     if args.timing:
         print(json.dumps(timing(args.device), indent=1))
@@ -169,10 +212,12 @@ def main():
     results = []
     t0 = time.perf_counter()
     for regime, drive, block in cases:
-        runs = [evaluate(drive, block, regime, args.blocks, *args.size, seed=s, device=args.device)
+        runs = [evaluate(drive, block, regime, args.blocks, *args.size, seed=s, device=args.device,
+                         adapt_every=args.adapt_every)
                 for s in range(args.seeds)]
         per_seed = [r for r, _ in runs]
-        mean = {m: {k: float(np.mean([r[m][k] for r in per_seed])) for k in per_seed[0][m] if k != "phi"}
+        mean = {m: {k: float(np.mean([r[m][k] for r in per_seed])) for k in per_seed[0][m]
+                    if k not in ("phi", "refits")}
                 for m in per_seed[0]}
         raw = {k: float(np.mean([r[k] for _, r in runs])) for k in runs[0][1]}
         results.append({"regime": regime, "phi": REGIMES[regime], "drive_std": drive, "block": block,
@@ -183,6 +228,7 @@ def main():
     print(f"{time.perf_counter() - t0:.0f} s", flush=True)
     with open(args.out, "w") as f:
         json.dump({"device": args.device, "size": args.size, "blocks": args.blocks, "burn_in": 5,
+                   "adapt_every": args.adapt_every,
                    "read_noise": READ_NOISE,
                    "psnr": "nuc_warp.metrics.mean_psnr over the frames of blocks >= burn_in: per frame 20 log10(peak /"
                            " RMSE) after the least-squares affine fit to the true scene, peak = the true frame's"
