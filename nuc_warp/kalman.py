@@ -74,6 +74,16 @@ def check_models(phi, q, mean, batch: int) -> tuple:
     return tuple(np.stack(v) for v in zip(*models))
 
 
+def pack_model(phi, q, mean) -> np.ndarray:
+    """The block-end kernel's model array of B models, float64 (B, MODEL_SIZE):
+    phi (B, 2, 2), q (B, 2, 2), mean (B, 2) -> phi_aa, phi_ab, phi_ba, phi_bb,
+    q_aa, q_ab, q_bb, m_a, m_b per row."""
+    phi, q, mean = (np.asarray(v, dtype=np.float64) for v in (phi, q, mean))
+    batch = phi.shape[0]
+    return np.ascontiguousarray(np.concatenate([phi.reshape(batch, 4), q[:, [0, 0, 1], [0, 1, 1]],
+                                                mean.reshape(batch, 2)], axis=1))
+
+
 def diagonal_model(sigma, alpha: float, beta: float) -> tuple:
     """The uncorrelated model of Torres & Hayat: Phi = diag(alpha, beta),
     Q = diag((1 - alpha^2) s_a^2, (1 - beta^2) s_b^2) from the variances in sigma."""
@@ -171,8 +181,7 @@ class KalmanEstimator(StatisticalEstimator):
         for target, values in ((self.detector_gain, ma), (self.detector_offset, mb), (self.gain, 1.0 / ma),
                                (self.offset, -mb / ma)):
             wp.copy(target, per_pixel(values))
-        packed = np.concatenate([self.phi.reshape(batch, 4), self.q[:, [0, 0, 1], [0, 1, 1]], self.mean_x], axis=1)
-        self.model = wp.array(np.ascontiguousarray(packed), dtype=wp.float64, device=dev)
+        self.model = wp.array(pack_model(self.phi, self.q, self.mean_x), dtype=wp.float64, device=dev)
 
     @property
     def parameters(self) -> dict:
@@ -271,8 +280,9 @@ def _fit_image(acc, noise, kind, estimator, where) -> tuple:
     """(phi, q, mean, q_clipped) of one image from its history's accumulators."""
     from .model import fit_model
 
-    fit = fit_model(acc, estimator, noise=noise if estimator == "eiv" else None)
-    r0, _, _, _ = acc.correlations(estimator if estimator == "eiv" else "centered", "population")
+    fit = fit_model(acc, estimator, noise=noise if estimator == "eiv" else None, pixel_fits=False)
+    # the centred R(0) per pixel (population mean), the fit's own but for the raw estimator
+    r0 = fit["r0"] if estimator in ("eiv", "centered") else acc.correlations("centered", "population")[0]
     if estimator == "eiv":
         r0 = r0 - noise.mean()
     finite = np.isfinite(r0).all(axis=(1, 2))
@@ -300,7 +310,10 @@ def _fit_image(acc, noise, kind, estimator, where) -> tuple:
 def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 32) -> dict:
     """The KalmanEstimator keywords from the CLI's parameters: ``phi``, ``q``,
     ``mean`` given (all three), ``model_from`` a ``nuc-warp model`` report.json
-    (``model_from_report``), or ``model_from="self"``: the first pass
+    (``model_from_report``), ``model_from="adaptive"``: the keywords of
+    ``AdaptiveKalmanEstimator`` (``adapt_every``, ``kind``; no first pass; the
+    driver's ``make_estimator`` builds that class when ``adapt_every`` is
+    there), or ``model_from="self"``: the first pass
     (``fit_self_model``) over the readers (one batch of the same shape) with
     ``kalman_model`` generalized or diagonal: one model and irradiance range
     per reader, each from that sequence alone; its range is kept for the
@@ -311,6 +324,10 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
     model_from = params.pop("model_from", "self") or "self"
     kind = params.pop("kalman_model", "generalized") or "generalized"
     phi, q, mean = params.pop("phi", None), params.pop("q", None), params.pop("mean", None)
+    adapt_every = params.pop("adapt_every", None)
+    if adapt_every is not None and model_from != "adaptive":
+        raise InputError("--adapt-every is the refit interval of --model-from adaptive: drop it or give "
+                         "--model-from adaptive")
     given = [v is not None for v in (phi, q, mean)]
     if any(given):
         if not all(given):
@@ -325,6 +342,15 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
                              "choose otherwise: drop one or the other")
         params.pop("model_method", None)
         return {**params, "phi": phi, "q": q, "mean": mean, "model_source": "given"}
+    if model_from == "adaptive":  # one pass: the filter refits its own model (nuc_warp/kalman_adaptive.py)
+        from .kalman_adaptive import ADAPT_EVERY
+
+        if params.pop("model_method", None) is not None:
+            raise InputError("--model-method chooses the fit of a --model-from REPORT.json, not of --model-from "
+                             "adaptive: drop it or give the report")
+        if kind not in MODELS:
+            raise InputError(f"--kalman-model must be one of {', '.join(MODELS)}, got '{kind}'")
+        return {**params, "adapt_every": ADAPT_EVERY if adapt_every is None else adapt_every, "kind": kind}
     if model_from != "self":
         method = params.pop("model_method", None)
         return {**params, **model_from_report(model_from, kind, method, params,
