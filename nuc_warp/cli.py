@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import signal
 import sys
 
@@ -26,6 +27,14 @@ from .errors import InputError
 
 
 class _Parser(argparse.ArgumentParser):
+    # a negative number is a value, not an option, in scientific notation too (--q 1e-4 -5e-5 1e-4):
+    # argparse's own pattern knows -5 and -0.5 only
+    NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = self.NEGATIVE_NUMBER
+
     def error(self, message):
         raise InputError(message)
 

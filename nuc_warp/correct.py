@@ -24,7 +24,7 @@ import warp as wp
 from . import __version__
 from . import manifest as run_manifest
 from .errors import InputError
-from .exr import HALF_MAX, PIXEL_TYPES, FrameWriter, check_compression, check_targets, write_exr
+from .exr import HALF_MAX, PIXEL_TYPES, FrameWriter, _attribute_value, check_compression, check_targets, write_exr
 from .io import check_utf8_path
 from .kalman import KalmanEstimator, resolve_parameters as kalman_parameters
 from .lms import LMSEstimator
@@ -395,6 +395,10 @@ def correct_sequences(readers: list, outdir: str, *, method: str = "lms", device
         _warn_short_sequences(readers, next(iter(estimators.values())))
         for shape, members in groups.items():  # its error messages name the sequence
             estimators[shape].image_names = [readers[k].name for k in members]
+    if method == "kalman":  # every frame says which model corrected it (fitted or read above, per sequence)
+        for shape, members in groups.items():
+            for b, k in enumerate(members):
+                writers[k].attributes["nucwarp:parameters"] = _attribute_value(estimators[shape].image_parameters(b))
     for folder in folders:
         probe_output_folder(folder)
     for r in readers:
@@ -523,9 +527,9 @@ def _warn_short_sequences(readers, estimator) -> None:
     estimate: a sequence of at most one block comes out uncorrected."""
     for r in readers:
         if estimator.causal and r.num_frames <= estimator.block:
-            log.warning("%s: %d frames, not more than one block (--block %d): the causal %s method "
-                        "leaves them uncorrected; use a shorter --block or --noncausal", r.path, r.num_frames,
-                        estimator.block, estimator.method)
+            what = "corrects them with its prior mean only" if estimator.method == "kalman" else "leaves them uncorrected"
+            log.warning("%s: %d frames, not more than one block (--block %d): the causal %s method %s; use a "
+                        "shorter --block or --noncausal", r.path, r.num_frames, estimator.block, estimator.method, what)
         elif r.num_frames < 2:
             log.warning("%s: 1 frame: the %s method needs at least 2 to estimate anything", r.path,
                         estimator.method)

@@ -239,7 +239,9 @@ def fit_self_model(chunks, batch, height, width, device=None, *, block=64, t_min
         {"phi" (B, 2, 2), "q" (B, 2, 2), "mean" (B, 2), "t_min", "t_max" (B,)
         (the range each image's pass used, estimated per image when not
         given), NumPy float64; "blocks", "kind", "estimator", "q_clipped"
-        (B,) bool: True where Q's negative eigenvalue was set to 0}.
+        (B,) bool: True where Q's negative eigenvalue was set to 0,
+        "noise_ratio" (B, 2): the history's estimation noise / signal
+        variance of a and b (NaN where not known)}.
 
     Sigma is the image-average of the pixels' centred R(0) (the estimation
     noise removed for eiv); a generalized Q that is not positive
@@ -271,16 +273,24 @@ def fit_self_model(chunks, batch, height, width, device=None, *, block=64, t_min
                          f"got {accs[0].count} (use a smaller --block or give --phi/--q/--mean)")
     where = (lambda k: f" of {est.image_name(k)}") if batch > 1 or names else (lambda k: "")
     fits = [_fit_image(acc, noise, kind, estimator, where(k)) for k, (acc, noise) in enumerate(zip(accs, noises))]
-    phi, q, mean, clipped = (np.stack(v) for v in zip(*fits))
+    phi, q, mean, clipped = (np.stack(v) for v in list(zip(*fits))[:4])
+    ratio = np.array([[np.nan, np.nan] if f[4] is None else f[4] for f in fits], dtype=np.float64)
     return {"phi": phi, "q": q, "mean": mean, "t_min": est.t_min.copy(), "t_max": est.t_max.copy(),
-            "blocks": accs[0].count, "kind": kind, "estimator": estimator, "q_clipped": clipped}
+            "blocks": accs[0].count, "kind": kind, "estimator": estimator, "q_clipped": clipped,
+            "noise_ratio": ratio}
 
 
 def _fit_image(acc, noise, kind, estimator, where) -> tuple:
-    """(phi, q, mean, q_clipped) of one image from its history's accumulators."""
+    """(phi, q, mean, q_clipped, noise_ratio) of one image from its history's
+    accumulators (noise_ratio: the fit's estimation noise / signal variance of
+    a and b, or None)."""
     from .model import fit_model
 
-    fit = fit_model(acc, estimator, noise=noise if estimator == "eiv" else None, pixel_fits=False)
+    try:
+        fit = fit_model(acc, estimator, noise=noise if estimator == "eiv" else None, pixel_fits=False)
+    except InputError as exc:
+        raise InputError(f"the model of the statistical history{where} cannot be fitted: {exc} (give "
+                         f"--phi/--q/--mean)") from None
     # the centred R(0) per pixel (population mean), the fit's own but for the raw estimator
     r0 = fit["r0"] if estimator in ("eiv", "centered") else acc.correlations("centered", "population")[0]
     if estimator == "eiv":
@@ -288,6 +298,13 @@ def _fit_image(acc, noise, kind, estimator, where) -> tuple:
     finite = np.isfinite(r0).all(axis=(1, 2))
     sigma = r0[finite].mean(axis=0)
     sigma = 0.5 * (sigma + sigma.T)
+    if fit.get("array_degenerate") or not np.linalg.eigvalsh(sigma).min() > 0:
+        ratio = fit.get("noise_ratio")
+        detail = f"; estimation noise / signal variance: a {ratio[0]:.2g}, b {ratio[1]:.2g}" if ratio else ""
+        raise InputError(f"the model fitted to the statistical history{where} is degenerate: the pixel-averaged R(0)"
+                         f"{' less the estimation noise' if estimator == 'eiv' else ''} is not positive definite, so "
+                         f"there is no Phi (the drift between blocks is below the blocks' estimation noise{detail}): "
+                         f"use longer blocks (--block) or give --phi/--q/--mean")
     phi = np.asarray(fit["array"]["phi"], dtype=np.float64)
     clipped = False
     if kind == "generalized":
@@ -304,7 +321,14 @@ def _fit_image(acc, noise, kind, estimator, where) -> tuple:
     if np.abs(np.linalg.eigvals(phi)).max() >= 1.0:
         raise InputError(f"the model fitted to the statistical history{where} is not stable (phi {phi.tolist()}): "
                          f"give --phi/--q/--mean")
-    return phi, q, np.asarray(fit["centre"], dtype=np.float64), clipped
+    return phi, q, np.asarray(fit["centre"], dtype=np.float64), clipped, fit.get("noise_ratio")
+
+
+# --model-from self warns when the statistical history it fits has fewer blocks than this
+FEW_FIT_BLOCKS = 10
+# ... and when the history's estimation noise exceeds the drift's variance by more than this (the
+# fit of 30 blocks of slow drift at L = 25 has 3.5 and is still close to the truth)
+NOISY_FIT_RATIO = 10.0
 
 
 def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 32) -> dict:
@@ -370,6 +394,18 @@ def resolve_parameters(params: dict, readers, device=None, chunk_frames: int = 3
     fit = fit_self_model(chunks(), len(readers), height, width, device, block=params.get("block", 64),
                          t_min=params.get("t_min"), t_max=params.get("t_max"),
                          noise_var=params.get("noise_var", 0.0), kind=kind, names=names)
+    noisy = np.nanmax(fit["noise_ratio"], axis=1) > NOISY_FIT_RATIO
+    for k in np.flatnonzero(noisy):
+        logging.getLogger(__name__).warning(
+            "%s: the statistical blocks' estimation noise is %.3gx the variance of the drift between them: the "
+            "fitted Kalman model (Phi %s) is unreliable; use longer blocks (--block) or give --phi/--q/--mean",
+            names[k], float(np.nanmax(fit["noise_ratio"][k])), np.round(fit["phi"][k], 3).tolist())
+    if fit["blocks"] < FEW_FIT_BLOCKS:
+        logging.getLogger(__name__).warning(
+            "%s: the Kalman model is fitted to %d blocks of the statistical method only (Phi %s): a fit of fewer "
+            "than %d is noisy and can correct worse than --method statistical; use a shorter --block or a longer "
+            "sequence, or give --phi/--q/--mean", ", ".join(names), fit["blocks"],
+            np.round(fit["phi"][0], 3).tolist(), FEW_FIT_BLOCKS)
     for k, name in enumerate(names):
         logging.getLogger(__name__).info("%s: kalman model (%s, eiv fit of %d statistical blocks): phi %s, q %s, "
                                          "mean %s", name, kind, fit["blocks"], fit["phi"][k].tolist(),
@@ -395,7 +431,12 @@ def model_from_report(path: str, kind: str = "generalized", method: str | None =
         with open(path, encoding="utf-8") as f:
             report = json.load(f)
         methods = report["methods"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+        if not isinstance(methods, dict) or not methods:
+            raise TypeError("its 'methods' holds no fit")
+    except KeyError as exc:
+        raise InputError(f"--model-from takes 'self' or a nuc-warp model report.json; {path} is not one (it has no "
+                         f"{exc})") from None
+    except (OSError, ValueError, TypeError) as exc:
         raise InputError(f"--model-from takes 'self' or a nuc-warp model report.json; {path}: {exc}") from None
     if method is None:
         method = "statistical" if "statistical" in methods else (next(iter(methods)) if len(methods) == 1 else None)
@@ -404,6 +445,8 @@ def model_from_report(path: str, kind: str = "generalized", method: str | None =
     if method not in methods:
         raise InputError(f"{path} has no fit of '{method}' (it has {', '.join(methods)})")
     fit = methods[method]
+    if fit.get("degenerate"):
+        raise InputError(f"{path}: the {method} fit is degenerate ({fit.get('warning')}): give --phi/--q/--mean")
     centre = fit.get("centre")
     if centre is None or any(v is None for v in centre) or fit.get("estimator") == "raw":
         raise InputError(f"{path}: the {method} fit has no population mean (estimator {fit.get('estimator')}, "

@@ -234,7 +234,7 @@ class AdaptiveKalmanEstimator(KalmanEstimator):
                 acc = _image_accumulator(self.history, k, pixels)
                 image_noise = None if noise is None else _ImageNoise(noise[k * pixels:(k + 1) * pixels])
                 with np.errstate(all="ignore"):
-                    phi, q, mean, _ = _fit_image(acc, image_noise, self.kind, self.fit_estimator, "")
+                    phi, q, mean, _, _ = _fit_image(acc, image_noise, self.kind, self.fit_estimator, "")
                 phi, q, mean = check_model(phi, q, mean)
                 stationary_model_covariance(phi, q)  # raises unless stable (_fit_image checks it too)
             except (InputError, np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:

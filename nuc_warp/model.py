@@ -175,7 +175,10 @@ def fit_model(acc: CorrelationAccumulator, estimator: str = "centered", centre: 
         matrix, "r0": the per-pixel centred R(0) before any noise removal
         (N, 2, 2), "centre": m, "samples": n, "estimator": ..., "centre_mode": ...,
         "noise_ratio": (Var e_a / Var a, Var e_b / Var b) of the history
-        (signal variance = centred variance minus the noise), or None}
+        (signal variance = centred variance minus the noise), or None,
+        "array_degenerate": True where the array-level R(0) (after eiv's
+        noise removal) is singular or not positive definite: its Phi is 0
+        and means nothing}
     """
     if estimator == "eiv" and noise is None:
         raise InputError("the eiv estimator needs the history's estimation-noise covariance (statistical method)")
@@ -193,9 +196,13 @@ def fit_model(acc: CorrelationAccumulator, estimator: str = "centered", centre: 
     good = (flags & mat22_kernels.FLAG_SINGULAR) == 0
     if not good.any():
         raise InputError("R(0) is singular at every pixel: the parameter history does not vary")
-    array = fit_transition(r0[good].mean(axis=0), r1[good].mean(axis=0), mean[good].mean(axis=0), "cpu",
-                           max_condition)
+    r0_array = r0[good].mean(axis=0)
+    array = fit_transition(r0_array, r1[good].mean(axis=0), mean[good].mean(axis=0), "cpu", max_condition)
     array = {k: v[0] for k, v in array.items()}
+    # no array-level Phi (the fit outputs 0) where the averaged R(0) is singular or, after eiv's noise
+    # removal, not positive definite: the history varies less than its estimation noise
+    degenerate = bool(array["flags"] & mat22_kernels.FLAG_SINGULAR) or \
+        not bool(np.linalg.eigvalsh(0.5 * (r0_array + r0_array.T)).min() > 0)
     ratio = None
     if noise_mean is not None:
         e = np.diagonal(noise_mean[good].mean(axis=0))
@@ -207,7 +214,7 @@ def fit_model(acc: CorrelationAccumulator, estimator: str = "centered", centre: 
     return {"pixels": pixels, "array": array, "r0": measured, "centre": m, "samples": acc.count,
             "estimator": estimator,
             "centre_mode": "population" if estimator == "eiv" else (centre if estimator == "centered" else "none"),
-            "valid_pixels": int(good.sum()), "noise_ratio": ratio}
+            "valid_pixels": int(good.sum()), "noise_ratio": ratio, "array_degenerate": degenerate}
 
 
 class StatisticalNoise:
@@ -421,7 +428,10 @@ def run_model(reader, *, methods=METHODS, estimator: str = "centered", centre: s
             raise InputError(f"{m}: only {accumulators[m].count} parameter sample(s); the model needs 3 "
                              f"(use more frames, a smaller --sample-every or --block)")
         used[m] = estimator if estimator != "eiv" or m in noises else "centered"
-        fits[m] = fit_model(accumulators[m], used[m], centre, noise=noises.get(m))
+        try:
+            fits[m] = fit_model(accumulators[m], used[m], centre, noise=noises.get(m))
+        except InputError as exc:  # say whose history
+            raise InputError(f"{reader.name}, {m} method: {exc}") from None
     ranges = {m: (float(est.t_min[0]), float(est.t_max[0])) for m, est in estimators.items()
               if m in ("statistical", "kalman")}
 
@@ -473,7 +483,13 @@ def _method_report(est, fit, estimator, mse, nmse, evaluated, full_scale, rough,
     ev = fa["eigenvalues"]
     ratio = fit["noise_ratio"]
     warning = None
-    if ratio is not None and max(ratio) > NOISE_RATIO_WARNING and estimator != "eiv":
+    degenerate = bool(fit.get("array_degenerate"))
+    q_eig = np.linalg.eigvalsh(0.5 * (np.asarray(fa["q"]) + np.asarray(fa["q"]).T))
+    if degenerate:
+        warning = ("no array-level fit: the pixel-averaged R(0)" + (" less the estimation noise" if estimator == "eiv"
+                   else "") + " is not positive definite (the history varies less than its estimation noise); "
+                   "Phi is 0 and the model unusable: use longer blocks or a longer sequence")
+    elif ratio is not None and max(ratio) > NOISE_RATIO_WARNING and estimator != "eiv":
         warning = (f"estimation noise / signal variance of the history ({ratio[0]:.2g} for a, {ratio[1]:.2g} for b) "
                    f"exceeds {NOISE_RATIO_WARNING}: Phi is attenuated toward 0; use --estimator eiv")
     return {
@@ -483,14 +499,15 @@ def _method_report(est, fit, estimator, mse, nmse, evaluated, full_scale, rough,
         "phi": fa["phi"].tolist(),
         "eigenvalues": [[float(v.real), float(v.imag)] for v in ev],
         "spectral_radius": float(fa["spectral_radius"]),
-        "stable": bool(fa["spectral_radius"] < 1.0),
+        "stable": bool(fa["spectral_radius"] < 1.0) and not degenerate,
+        "degenerate": degenerate,
         "det": float(fa["determinant"]),
         "abs_det": float(abs(fa["determinant"])),
         "g12": float(fa["g12"]),
         "noise_var": {"a": float(fa["noise_var"][0]), "b": float(fa["noise_var"][1])},
         "drive_mean": {"a": float(fa["drive_mean"][0]), "b": float(fa["drive_mean"][1])},
         "q": fa["q"].tolist(),
-        "q_psd": not bool(fa["flags"] & FLAGS["q_not_psd"]),
+        "q_psd": not bool(fa["flags"] & FLAGS["q_not_psd"]) and bool(q_eig.min() >= -1e-12 * max(abs(q_eig).max(), 1e-300)),
         "centre": [None if np.isnan(v) else float(v) for v in fit["centre"]],
         "diagonal": {"alpha": float(fa["diagonal"][0]), "beta": float(fa["diagonal"][1])},
         "noise_ratio": None if ratio is None else {"a": ratio[0], "b": ratio[1]},

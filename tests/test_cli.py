@@ -86,3 +86,14 @@ def test_cold_start_says_once_that_it_compiles(tmp_path):
         if expected:  # before the bar's first line
             assert result.stderr.index(COMPILE_NOTICE) < result.stderr.index("frame/s")
     assert any("roughness" in name for name in os.listdir(target))  # compiled into the new cache
+
+
+def test_negative_numbers_in_scientific_notation_are_values():
+    # argparse alone takes -5e-5 for an option: "--q: expected 3 arguments"
+    from nuc_warp.cli import build_parser
+
+    args = build_parser().parse_args(["correct", "x.npy", "--method", "kalman", "--q", "1e-4", "-5e-5", "1e-4",
+                                      "--mean", "1", "-1E-3", "--phi", "0.9", "-.1", "0", "-0.8e0",
+                                      "--noise-var", "-1e-4"])
+    assert args.q == [1e-4, -5e-5, 1e-4] and args.mean == [1.0, -1e-3] and args.phi == [0.9, -0.1, 0.0, -0.8]
+    assert args.noise_var == -1e-4

@@ -370,3 +370,73 @@ def test_predicted_correction_needs_the_causal_filter():
     with pytest.raises(InputError, match="kalman-correction"):
         KalmanEstimator(1, 4, 4, "cpu", correction="smoothed")
     assert KalmanEstimator(1, 4, 4, "cpu", causal=False).correction == "filtered"
+
+
+def blackbody_sequence(seed, frames=400, height=16, width=20, block=25):
+    """One irradiance per frame shared by every pixel (a blackbody at varying
+    temperature), fixed pattern drifting with Phi = 0.9 I per block: the
+    blocks' estimation errors are common to all pixels."""
+    r = np.random.default_rng(seed)
+    a, b = 1 + 0.05 * r.standard_normal((height, width)), 0.03 * r.standard_normal((height, width))
+    gains, offsets = [], []
+    for _ in range(frames // block):
+        gains.append(a.copy())
+        offsets.append(b.copy())
+        a = 1 + 0.9 * (a - 1) + 0.0087 * r.standard_normal((height, width))
+        b = 0.9 * b + 0.0087 * r.standard_normal((height, width))
+    k = np.arange(frames) // block
+    t = r.uniform(T_MIN, T_MAX, (frames, 1, 1))
+    y = np.array(gains)[k] * t + np.array(offsets)[k] + NOISE * r.standard_normal((frames, height, width))
+    return y.astype(np.float32)
+
+
+def test_degenerate_self_fit_is_an_error_not_a_zero_phi(tmp_path, capsys):
+    # the history varies less than its estimation noise: after eiv's noise removal the
+    # averaged R(0) is indefinite and there is no Phi (the fit's outputs are 0). That was
+    # used as Phi = 0 (a filter that hardly corrects) with exit 0; now each route refuses it
+    import json
+
+    from nuc_warp.cli import main
+    from nuc_warp.kalman import fit_self_model, model_from_report
+
+    frames = blackbody_sequence(seed=1)
+    with pytest.raises(InputError, match="is degenerate: the pixel-averaged R\\(0\\) less the estimation noise is not "
+                                         "positive definite.*give --phi/--q/--mean"):
+        fit_self_model([frames], 1, 16, 20, "cpu", block=25, t_min=T_MIN, t_max=T_MAX, noise_var=NOISE**2)
+    np.save(tmp_path / "bb.npy", frames)
+    common = [str(tmp_path / "bb.npy"), "--full-scale", "1", "--quiet", "--device", "cpu", "--block", "25", "--tmin",
+              str(T_MIN), "--tmax", str(T_MAX), "--noise-var", str(NOISE**2)]
+    assert main(["correct", *common, "-o", str(tmp_path / "out"), "--method", "kalman"]) == 2
+    assert "is degenerate" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "frame_000000.exr").exists()
+    # the model report says so, and its fit is not taken
+    assert main(["model", *common, "-o", str(tmp_path / "rep"), "--methods", "statistical", "--estimator", "eiv"]) == 0
+    fit = json.loads((tmp_path / "rep" / "report.json").read_text())["methods"]["statistical"]
+    assert fit["degenerate"] and not fit["stable"] and not fit["q_psd"] and "no array-level fit" in fit["warning"]
+    with pytest.raises(InputError, match="the statistical fit is degenerate"):
+        model_from_report(str(tmp_path / "rep" / "report.json"))
+    (tmp_path / "other.json").write_text('{"a": 1}')
+    with pytest.raises(InputError, match="other.json is not one \\(it has no 'methods'\\)"):
+        model_from_report(str(tmp_path / "other.json"))
+
+
+def test_self_fit_of_few_blocks_warns_and_frames_carry_the_model(tmp_path, caplog):
+    import json
+
+    from nuc_warp.cli import main
+    from nuc_warp.exr import read_exr
+
+    sim = simulate_sequence(300, 16, 20, block_length=50, phi=PHI, drive_std=(0.02, 0.02), mean=(1.0, 0.05),
+                            scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE, bits=14, seed=3)
+    np.save(tmp_path / "sim.npy", sim.frames)
+    out = tmp_path / "out"
+    with caplog.at_level("WARNING"):
+        assert main(["correct", str(tmp_path / "sim.npy"), "--bits", "14", "-o", str(out), "--quiet", "--device",
+                     "cpu", "--method", "kalman", "--block", "50", "--tmin", "0.2", "--tmax", "0.7", "--noise-var",
+                     str(NOISE**2)]) == 0
+    assert any("fitted to 6 blocks of the statistical method only" in r.getMessage() for r in caplog.records)
+    # every frame names the model that corrected it: the fitted one, not the options' None
+    run = json.loads((out / "run.json").read_text())["parameters"]
+    frame = json.loads(read_exr(str(out / "frame_000123.exr"))[1]["nucwarp:parameters"])
+    assert frame["phi"] == run["phi"] and frame["q"] == run["q"] and frame["mean"] == run["mean"]
+    assert frame["model"] == "self (generalized, eiv)" and frame["t_min"] == T_MIN

@@ -101,8 +101,8 @@ def test_a_failed_refit_keeps_the_model_and_is_counted(device, monkeypatch):
     assert np.abs(np.linalg.eigvals(est.phi[0])).max() < 1
     good = est.phi[0].copy(), est.q[0].copy(), est.mean_x[0].copy(), est.model.numpy().copy()
     # an unstable Phi that passes the fit's own check, then a non-finite model: both kept out
-    models = iter([(np.array([[1.05, 0.0], [0.0, 0.5]]), 1e-4 * np.eye(2), np.array([1.0, 0.05]), False),
-                   (np.full((2, 2), np.nan), 1e-4 * np.eye(2), np.array([1.0, 0.05]), False)])
+    models = iter([(np.array([[1.05, 0.0], [0.0, 0.5]]), 1e-4 * np.eye(2), np.array([1.0, 0.05]), False, None),
+                   (np.full((2, 2), np.nan), 1e-4 * np.eye(2), np.array([1.0, 0.05]), False, None)])
     monkeypatch.setattr(adaptive_module, "_fit_image", lambda *a: next(models))
     est.process(dev[4 * 50 * pixels:5 * 50 * pixels])
     assert "spectral radius" in est.last_failure[0]
