@@ -305,13 +305,32 @@ _METHOD_OPTIONS = {
 }
 
 
+def given_options(argv: list) -> set:
+    """The destinations of the options written on the command line ``argv``
+    (a value equal to the default counts too): a parse with no defaults."""
+    parser = build_parser()
+    parsers = [parser] + [p for a in parser._actions if isinstance(a, argparse._SubParsersAction)
+                          for p in a.choices.values()]
+    for p in parsers:
+        for action in p._actions:
+            if action.dest not in ("command", "help"):
+                action.default = argparse.SUPPRESS
+    return set(vars(parser.parse_args(argv)))
+
+
+def _given(args, dest: str, defaults) -> bool:
+    given = getattr(args, "given", None)
+    return dest in given if given is not None else getattr(args, dest) != getattr(defaults, dest)
+
+
 def check_method_options(args) -> None:
     """Refuse an option that the chosen method does not read (``--lr`` with
     ``--method rls``, ``--block`` with LMS, ...): the run would ignore it. An
-    option counts as given when it differs from its default."""
+    option counts as given when it is on the command line (``args.given``,
+    from ``main``), else when it differs from its default."""
     defaults = build_parser().parse_args(["correct"])
     for dest, (flag, methods) in _METHOD_OPTIONS.items():
-        if args.method not in methods and getattr(args, dest) != getattr(defaults, dest):
+        if args.method not in methods and _given(args, dest, defaults):
             raise InputError(f"{flag} applies to --method {' or '.join(methods)} only, not to --method "
                              f"{args.method}: drop it or choose that method")
     if args.adaptive_scale is not None and not args.adaptive:
@@ -401,6 +420,14 @@ def _run_model(args) -> int:
         reader = sample_reader()
         print(f"no INPUT: modelling the bundled sample ({reader.name}, {reader.num_frames} frames)", file=sys.stderr)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    twice = sorted({m for m in methods if methods.count(m) > 1})
+    if twice:
+        raise InputError(f"--methods lists {', '.join(twice)} more than once")
+    defaults = build_parser().parse_args(["model"])
+    for dest, (flag, readers_of) in _METHOD_OPTIONS.items():  # an option none of the methods reads
+        if hasattr(args, dest) and not set(methods) & set(readers_of) and _given(args, dest, defaults):
+            raise InputError(f"{flag} applies to the {' or '.join(readers_of)} method only, which --methods "
+                             f"{','.join(methods)} does not include: drop it or add the method")
     report_targets(args.output, methods, args.overwrite)  # refuse before the run, not after it
     probe_output_folder(args.output)
     params = {m: method_parameters(args, reader.full_scale, m) for m in methods if m in ("lms", "rls", "statistical", "kalman")}
@@ -470,6 +497,7 @@ def main(argv=None) -> int:
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if _main_thread() else None
     try:
         args = build_parser().parse_args(argv)
+        args.given = given_options(sys.argv[1:] if argv is None else argv)
         _init_warp_quietly()
         runners = {"correct": _run_correct, "model": _run_model, "simulate": _run_simulate}
         return runners[args.command](args)

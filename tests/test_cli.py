@@ -97,3 +97,23 @@ def test_negative_numbers_in_scientific_notation_are_values():
                                       "--noise-var", "-1e-4"])
     assert args.q == [1e-4, -5e-5, 1e-4] and args.mean == [1.0, -1e-3] and args.phi == [0.9, -0.1, 0.0, -0.8]
     assert args.noise_var == -1e-4
+
+
+def test_an_option_at_its_default_value_that_the_method_does_not_read_is_refused(tmp_path, capsys):
+    # given on the command line counts, whatever the value: --kalman-model generalized is the default
+    from nuc_warp.cli import main
+
+    np.save(tmp_path / "s.npy", np.random.default_rng(0).integers(0, 2**14, (8, 6, 8)).astype(np.uint16))
+    seq = str(tmp_path / "s.npy")
+    for argv, message in ((["correct", seq, "--method", "statistical", "--kalman-model", "generalized"],
+                           "--kalman-model applies to --method kalman only"),
+                          (["correct", seq, "--method", "statistical", "--model-from", "self"],
+                           "--model-from applies to --method kalman only"),
+                          (["model", seq, "--methods", "kalman", "--smoothing", "0.3"],
+                           "--smoothing applies to the statistical method only, which --methods kalman"),
+                          (["model", seq, "--methods", "statistical", "--kalman-model", "diagonal"],
+                           "--kalman-model applies to the kalman method only"),
+                          (["model", seq, "--methods", "kalman,kalman"], "--methods lists kalman more than once")):
+        assert main([*argv, "-o", str(tmp_path / "out"), "--quiet", "--device", "cpu"]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
