@@ -318,7 +318,8 @@ class RawReader(FrameReader):
             other = ">" + self.dtype.str[1:] if self.dtype.byteorder != ">" else "<" + self.dtype.str[1:]
             raise InputError(
                 f"{path}: the samples look byte-swapped: read as '{self.dtype.str}' the first frame is noise "
-                f"(neighbour differences {native:.0%} of its level), as '{other}' smooth ({swapped:.2%}); "
+                f"(neighbour differences {min(native, 9.99):.0%}{'+' if native > 9.99 else ''} of its level), as "
+                f"'{other}' smooth ({swapped:.2%}); "
                 f"give --dtype '{other}' (or '{self.dtype.str}' to read it as it is)")
 
     def read_counts(self, start, stop):
@@ -487,8 +488,9 @@ def _roughness(frame: np.ndarray) -> float:
     """Median |difference| of neighbouring samples over the median |sample|
     of a frame's finite samples (inf where it has too few or a zero level):
     ~1e-3 for an IR image, ~1 for bytes read in the wrong order."""
-    x = frame.astype(np.float64).ravel()
-    d = np.abs(np.diff(x))
+    with np.errstate(all="ignore"):  # a byte-swapped float frame holds NaN and huge values
+        x = frame.astype(np.float64).ravel()
+        d = np.abs(np.diff(x))
     d, x = d[np.isfinite(d)], x[np.isfinite(x)]
     level = np.median(np.abs(x)) if x.size >= 16 else 0.0
     return float(np.median(d) / level) if level > 0 and d.size else float("inf")

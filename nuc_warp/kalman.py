@@ -318,9 +318,18 @@ def _fit_image(acc, noise, kind, estimator, where) -> tuple:
         if not (abs(alpha) < 1 and abs(beta) < 1):
             raise InputError(f"the diagonal model fitted to the statistical history{where} is not stable "
                              f"(alpha {alpha:.4g}, beta {beta:.4g}): give --phi/--q/--mean")
-    if np.abs(np.linalg.eigvals(phi)).max() >= 1.0:
+    eigenvalues = np.linalg.eigvals(phi)
+    if np.abs(eigenvalues).max() >= 1.0:
         raise InputError(f"the model fitted to the statistical history{where} is not stable (phi {phi.tolist()}): "
                          f"give --phi/--q/--mean")
+    if (eigenvalues.real <= 0).any():
+        # detector drift persists from block to block; a Phi that flips the sign of a deviation is the fit of
+        # the blocks' estimation noise (measured: filters with it correct worse than the raw frames)
+        raise InputError(f"the model fitted to the statistical history{where} is implausible: Phi's eigenvalues "
+                         f"{np.round(eigenvalues, 3).tolist()} have a real part <= 0 (parameters that alternate "
+                         f"from block to block): the history is dominated by the blocks' estimation noise (short "
+                         f"blocks, or a scene whose irradiance all pixels share, such as a blackbody); use longer "
+                         f"blocks (--block) or give --phi/--q/--mean")
     return phi, q, np.asarray(fit["centre"], dtype=np.float64), clipped, fit.get("noise_ratio")
 
 
@@ -434,10 +443,10 @@ def model_from_report(path: str, kind: str = "generalized", method: str | None =
         if not isinstance(methods, dict) or not methods:
             raise TypeError("its 'methods' holds no fit")
     except KeyError as exc:
-        raise InputError(f"--model-from takes 'self' or a nuc-warp model report.json; {path} is not one (it has no "
+        raise InputError(f"--model-from takes 'self', 'adaptive' or a nuc-warp model report.json; {path} is not one (it has no "
                          f"{exc})") from None
     except (OSError, ValueError, TypeError) as exc:
-        raise InputError(f"--model-from takes 'self' or a nuc-warp model report.json; {path}: {exc}") from None
+        raise InputError(f"--model-from takes 'self', 'adaptive' or a nuc-warp model report.json; {path}: {exc}") from None
     if method is None:
         method = "statistical" if "statistical" in methods else (next(iter(methods)) if len(methods) == 1 else None)
         if method is None:

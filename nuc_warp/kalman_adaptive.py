@@ -203,13 +203,11 @@ class AdaptiveKalmanEstimator(KalmanEstimator):
         self.history.add(self.stat_gain, self.stat_offset)
         self._view.last_block_frames = int(n)
         self.noise.observer(self.history.count - 1, self.stat_gain, self.stat_offset)
-        super().launch_block_end(n, slot)
-
-    def _finish_block(self) -> None:
-        super()._finish_block()
-        # counted on the history (in the state: a resumed run refits at the same blocks)
+        # refit before this block's update, so that the update and the next block's correction use the new
+        # model; counted on the history (in the state: a resumed run refits at the same blocks)
         if self.history.count % self.adapt_every == 0:
             self.refit()
+        super().launch_block_end(n, slot)
 
     def finish(self) -> None:
         """End of the sequence: the partial last block, then a refit on every

@@ -440,3 +440,26 @@ def test_self_fit_of_few_blocks_warns_and_frames_carry_the_model(tmp_path, caplo
     frame = json.loads(read_exr(str(out / "frame_000123.exr"))[1]["nucwarp:parameters"])
     assert frame["phi"] == run["phi"] and frame["q"] == run["q"] and frame["mean"] == run["mean"]
     assert frame["model"] == "self (generalized, eiv)" and frame["t_min"] == T_MIN
+
+
+@pytest.mark.parametrize("phi, refused", [(-0.5, True), (0.5, False)])
+def test_a_fitted_phi_with_a_negative_eigenvalue_is_refused(phi, refused):
+    # a history whose deviations flip sign from block to block (the fit of estimation noise on short blocks
+    # of a blackbody, measured: its predicted correction puts the pattern back reversed, worse than raw)
+    from nuc_warp.kalman import _fit_image
+    from nuc_warp.model import CorrelationAccumulator
+
+    rng = np.random.default_rng(4)
+    n = 2000
+    acc = CorrelationAccumulator(n, "cpu")
+    x = rng.normal(0, 0.05, (n, 2))
+    for _ in range(40):
+        x = phi * x + rng.normal(0, 0.02, (n, 2))
+        acc.add(wp.array((1 + x[:, 0]).astype(np.float32), device="cpu"),
+                wp.array(x[:, 1].astype(np.float32), device="cpu"))
+    if refused:
+        with pytest.raises(InputError, match=r"is implausible: Phi's eigenvalues .* real part <= 0"):
+            _fit_image(acc, None, "generalized", "centered", "")
+    else:
+        fitted = _fit_image(acc, None, "generalized", "centered", "")[0]
+        np.testing.assert_allclose(np.diag(fitted), [phi, phi], atol=0.05)

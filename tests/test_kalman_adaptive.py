@@ -52,10 +52,11 @@ def test_adaptive_model_is_the_self_fit_and_filters_nearly_as_well(device):
     # the device model is the host's
     packed = adaptive.model.numpy()[0]
     np.testing.assert_array_equal(packed[:4], adaptive.phi[0].ravel())
-    # until the first refit (the prior: Phi = I, Q -> infinity) it is the statistical method
-    np.testing.assert_allclose(gains(histories["adaptive"])[:8], gains(histories["statistical"])[:8], rtol=0,
+    # until the first refit (the prior: Phi = I, Q -> infinity) it is the statistical method; the refit at
+    # the 8th block end comes before that block's update, so the 8th estimate is the filter's
+    np.testing.assert_allclose(gains(histories["adaptive"])[:7], gains(histories["statistical"])[:7], rtol=0,
                                atol=1e-6)
-    assert abs(gains(histories["adaptive"])[8] - gains(histories["statistical"])[8]).max() > 1e-3
+    assert abs(gains(histories["adaptive"])[7] - gains(histories["statistical"])[7]).max() > 1e-3
     truth = sim.gain
     got = {name: rmse(h, truth, 5) for name, h in histories.items()}
     after = {name: rmse(h, truth, 8) for name, h in histories.items()}

@@ -151,7 +151,9 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, case):
                                   "kalman-adaptive"])
 def test_disk_full_leaves_no_hole_after_resume(tmp_path, monkeypatch, device, case):
     method, params, _ = METHODS[case]
-    path = write_sequence(tmp_path / "s.npy", 72, shape=(8, 16))
+    # seed 1: the Kalman self-fit of its 6 blocks has Phi eigenvalues 0.13 +- 0.002j (seed 0's have a real
+    # part < 0, a fit of the estimation noise that --model-from self refuses)
+    path = write_sequence(tmp_path / "s.npy", 72, seed=1, shape=(8, 16))
     kw = dict(method=method, device=device, method_params=params, chunk_frames=4)
     fail_writes_at(monkeypatch, 37)
     out = tmp_path / "out"
