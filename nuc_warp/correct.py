@@ -244,9 +244,13 @@ class CorrectionSummary:
                 note += (f"; kalman model refitted {s.kalman_model['refits']} time(s)"
                          + (f", {failed} refit(s) failed and kept the model" if failed else ""))
             warnings = ""
+            if s.kalman_model is not None and s.kalman_model["refits"] == 0:
+                warnings = ("; WARNING: no refit of the Kalman model succeeded, so the filter kept its prior: the "
+                            "frames are the causal statistical method's (last failure: "
+                            f"{s.kalman_model['last_failure'] or 'none'})")
             # e.g. --tmin/--tmax that miss the data; a flat raw sequence (roughness 0) has nothing to compare
             if s.roughness_raw > 0 and s.roughness_corrected > ROUGHER_WARNING * s.roughness_raw:
-                warnings = (f"; WARNING: the corrected frames are {s.roughness_corrected / s.roughness_raw:.3g}x as "
+                warnings += (f"; WARNING: the corrected frames are {s.roughness_corrected / s.roughness_raw:.3g}x as "
                            f"rough as the raw ones: check the method's parameters")
             if s.invalid_pixels and s.image_pixels and s.invalid_pixels > INVALID_WARNING * s.image_pixels:
                 warnings += (f"; WARNING: {s.invalid_pixels / s.image_pixels:.0%} of the pixels have no valid gain "

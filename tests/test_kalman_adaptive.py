@@ -183,3 +183,9 @@ def test_cli_model_from_adaptive_end_to_end(tmp_path, capsys):
         assert message in capsys.readouterr().err
     assert main(argv[:-2] + ["--adapt-every", "4", "--overwrite"]) == 2
     assert "--adapt-every is the refit interval of --model-from adaptive" in capsys.readouterr().err
+    # no refit succeeds (2 blocks: the fit needs 3): the summary says the frames are the statistical method's
+    np.save(tmp_path / "short.npy", sim.frames[:100])
+    argv[1] = str(tmp_path / "short.npy")
+    assert main(argv + ["--overwrite"]) == 0
+    assert "WARNING: no refit of the Kalman model succeeded" in capsys.readouterr().out
+    assert json.loads((out / "run.json").read_text())["kalman_model"]["refits"] == 0
