@@ -62,14 +62,13 @@ SUMMARY = re.compile(r"(\d+) frames in, (\d+) written(?: \(\d+ corrected by this
 
 
 def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    """bench/run.py's ``cpu_model`` (loaded by its path: this file's folder is off sys.path)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("nuc_warp_bench_run", os.path.join(HERE, "run.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.cpu_model()
 
 
 def _gpus() -> list:

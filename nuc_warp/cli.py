@@ -318,21 +318,34 @@ def given_options(argv: list) -> set:
     return set(vars(parser.parse_args(argv)))
 
 
-def _given(args, dest: str, defaults) -> bool:
-    given = getattr(args, "given", None)
-    return dest in given if given is not None else getattr(args, dest) != getattr(defaults, dest)
+def _given_dests(args) -> set:
+    """The options given: those on the command line (``args.given``, from
+    ``main``), else those that differ from their defaults."""
+    if getattr(args, "given", None) is not None:
+        return args.given
+    defaults = vars(build_parser().parse_args([args.command]))
+    return {dest for dest, value in vars(args).items() if dest in defaults and value != defaults[dest]}
+
+
+def refuse_unread_options(args, methods: list) -> None:
+    """Refuse an option that none of ``methods`` (the methods the command
+    runs) reads (``--lr`` with ``--method rls``, ``--block`` with LMS, ...):
+    the run would ignore it."""
+    given = _given_dests(args)
+    for dest, (flag, readers) in _METHOD_OPTIONS.items():
+        if dest in given and not set(methods) & set(readers):
+            if args.command == "correct":
+                raise InputError(f"{flag} applies to --method {' or '.join(readers)} only, not to --method "
+                                 f"{args.method}: drop it or choose that method")
+            raise InputError(f"{flag} applies to the {' or '.join(readers)} method only, which --methods "
+                             f"{','.join(methods)} does not include: drop it or add the method")
 
 
 def check_method_options(args) -> None:
-    """Refuse an option that the chosen method does not read (``--lr`` with
-    ``--method rls``, ``--block`` with LMS, ...): the run would ignore it. An
-    option counts as given when it is on the command line (``args.given``,
-    from ``main``), else when it differs from its default."""
+    """Refuse an option that the chosen method does not read
+    (``refuse_unread_options``) and options that contradict each other."""
+    refuse_unread_options(args, [args.method])
     defaults = build_parser().parse_args(["correct"])
-    for dest, (flag, methods) in _METHOD_OPTIONS.items():
-        if args.method not in methods and _given(args, dest, defaults):
-            raise InputError(f"{flag} applies to --method {' or '.join(methods)} only, not to --method "
-                             f"{args.method}: drop it or choose that method")
     if args.adaptive_scale is not None and not args.adaptive:
         raise InputError("--adaptive-scale sets the scale of --adaptive, which is not given: add --adaptive")
     if args.sigma is not None and args.filter != "gaussian":
@@ -423,11 +436,7 @@ def _run_model(args) -> int:
     twice = sorted({m for m in methods if methods.count(m) > 1})
     if twice:
         raise InputError(f"--methods lists {', '.join(twice)} more than once")
-    defaults = build_parser().parse_args(["model"])
-    for dest, (flag, readers_of) in _METHOD_OPTIONS.items():  # an option none of the methods reads
-        if hasattr(args, dest) and not set(methods) & set(readers_of) and _given(args, dest, defaults):
-            raise InputError(f"{flag} applies to the {' or '.join(readers_of)} method only, which --methods "
-                             f"{','.join(methods)} does not include: drop it or add the method")
+    refuse_unread_options(args, methods)
     report_targets(args.output, methods, args.overwrite)  # refuse before the run, not after it
     probe_output_folder(args.output)
     params = {m: method_parameters(args, reader.full_scale, m) for m in methods if m in ("lms", "rls", "statistical", "kalman")}

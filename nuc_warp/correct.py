@@ -531,7 +531,8 @@ def _warn_short_sequences(readers, estimator) -> None:
     estimate: a sequence of at most one block comes out uncorrected."""
     for r in readers:
         if estimator.causal and r.num_frames <= estimator.block:
-            what = "corrects them with its prior mean only" if estimator.method == "kalman" else "leaves them uncorrected"
+            what = ("corrects them with its prior mean only" if estimator.method == "kalman"
+                    else "leaves them uncorrected")
             log.warning("%s: %d frames, not more than one block (--block %d): the causal %s method %s; use a "
                         "shorter --block or --noncausal", r.path, r.num_frames, estimator.block, estimator.method, what)
         elif r.num_frames < 2:

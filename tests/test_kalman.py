@@ -22,6 +22,16 @@ def drift_sequence(blocks=30, block=100, drive=0.02, height=16, width=20, seed=5
     return sim, sim.frames.astype(np.float32)
 
 
+def saved_drift_sequence(tmp_path, frames=600):
+    """The CLI tests' input: slow drift (PHI) in blocks of 50 frames, 16x20,
+    14-bit counts, uniform irradiance in [T_MIN, T_MAX], saved as
+    tmp_path/sim.npy; returns the simulation."""
+    sim = simulate_sequence(frames, 16, 20, block_length=50, phi=PHI, drive_std=(0.02, 0.02), mean=(1.0, 0.05),
+                            scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE, bits=14, seed=3)
+    np.save(tmp_path / "sim.npy", sim.frames)
+    return sim
+
+
 def true_q(drive):
     return np.diag([drive**2, drive**2])
 
@@ -196,9 +206,7 @@ def test_cli_kalman_model_from_self_end_to_end(tmp_path, capsys):
     from nuc_warp.exr import read_exr
     from nuc_warp.kalman import fit_self_model
 
-    sim = simulate_sequence(600, 16, 20, block_length=50, phi=PHI, drive_std=(0.02, 0.02), mean=(1.0, 0.05),
-                            scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE, bits=14, seed=3)
-    np.save(tmp_path / "sim.npy", sim.frames)
+    sim = saved_drift_sequence(tmp_path)
     out = tmp_path / "out"
     argv = ["correct", str(tmp_path / "sim.npy"), "--bits", "14", "-o", str(out), "--quiet", "--device", "cpu",
             "--method", "kalman", "--block", "50", "--tmin", "0.2", "--tmax", "0.7", "--noise-var", str(NOISE**2),
@@ -271,9 +279,7 @@ def test_model_report_of_the_filter(tmp_path):
 
     from nuc_warp.cli import main
 
-    sim = simulate_sequence(600, 16, 20, block_length=50, phi=PHI, drive_std=(0.02, 0.02), mean=(1.0, 0.05),
-                            scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE, bits=14, seed=3)
-    np.save(tmp_path / "sim.npy", sim.frames)
+    saved_drift_sequence(tmp_path)
     assert main(["model", str(tmp_path / "sim.npy"), "--bits", "14", "-o", str(tmp_path / "rep"), "--quiet",
                  "--device", "cpu", "--methods", "statistical,kalman", "--block", "50", "--tmin", "0.2", "--tmax",
                  "0.7", "--noise-var", str(NOISE**2), "--estimator", "eiv"]) == 0
@@ -426,9 +432,7 @@ def test_self_fit_of_few_blocks_warns_and_frames_carry_the_model(tmp_path, caplo
     from nuc_warp.cli import main
     from nuc_warp.exr import read_exr
 
-    sim = simulate_sequence(300, 16, 20, block_length=50, phi=PHI, drive_std=(0.02, 0.02), mean=(1.0, 0.05),
-                            scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE, bits=14, seed=3)
-    np.save(tmp_path / "sim.npy", sim.frames)
+    sim = saved_drift_sequence(tmp_path, 300)
     out = tmp_path / "out"
     with caplog.at_level("WARNING"):
         assert main(["correct", str(tmp_path / "sim.npy"), "--bits", "14", "-o", str(out), "--quiet", "--device",

@@ -12,9 +12,8 @@ from nuc_warp import StatisticalEstimator
 from nuc_warp.estimator import collect_history, to_device_frames
 from nuc_warp.kalman import KalmanEstimator, fit_self_model
 from nuc_warp.kalman_adaptive import ADAPT_EVERY, PRIOR_VARIANCE, AdaptiveKalmanEstimator
-from nuc_warp.simulate import simulate_sequence
 
-from test_kalman import NOISE, PHI, T_MAX, T_MIN, drift_sequence
+from test_kalman import NOISE, PHI, T_MAX, T_MIN, drift_sequence, saved_drift_sequence
 
 COMMON = dict(block=100, t_min=T_MIN, t_max=T_MAX, noise_var=NOISE**2)
 
@@ -149,9 +148,7 @@ def test_cli_model_from_adaptive_end_to_end(tmp_path, capsys):
     from nuc_warp.cli import build_parser, main
     from nuc_warp.exr import read_exr
 
-    sim = simulate_sequence(600, 16, 20, block_length=50, phi=PHI, drive_std=(0.02, 0.02), mean=(1.0, 0.05),
-                            scene="uniform", scene_range=(T_MIN, T_MAX), read_noise=NOISE, bits=14, seed=3)
-    np.save(tmp_path / "sim.npy", sim.frames)
+    sim = saved_drift_sequence(tmp_path)
     out = tmp_path / "out"
     argv = ["correct", str(tmp_path / "sim.npy"), "--bits", "14", "-o", str(out), "--quiet", "--device", "cpu",
             "--method", "kalman", "--block", "50", "--tmin", "0.2", "--tmax", "0.7", "--noise-var", str(NOISE**2),
